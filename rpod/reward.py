@@ -1,0 +1,58 @@
+"""The paper's two reward streams (eq. tworewards), each term reported separately.
+
+r1 (shaping, discounted by gamma1) = - (a - a_ref)^T M (a - a_ref)      LQR reference acceleration
+                                     - alpha^T Q alpha                   alpha = [2 q_err_v, omega - omega_des]
+                                     - u^T P u                           control cost on the saturated command
+                                     - c sin(pi/2 |r_p| / r_col)         only while the port is inside the box
+r2 (bonus, discounted by gamma2)   =   d  when the docking gates hold.
+
+Timing (ours; the paper writes r(x_t, u_t)): the terms that u_t drives directly (acceleration error,
+control cost) use x_t and u_t; the terms of where u_t leads (attitude, collision, docking) use x_{t+1}, so
+the step that docks is the step that earns the bonus.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from rpod import backend as B
+from rpod.config import Scenario
+from rpod.lqr import lqr_reference
+from rpod.plant import collided, docked, port_state
+from rpod.rotations import attitude_error
+
+TERMS = ("lqr", "attitude", "control", "collision", "dock")
+
+
+def reward_terms(x: Any, u_sat: Any, x_next: Any, scenario: Scenario, is_docked: Any = None) -> dict[str, Any]:
+    """Each reward term (..., ) for a transition x --u_sat--> x_next; u_sat already saturated (N, N*m).
+
+    `is_docked` may pass docked(x_next) when the caller has it already."""
+    a = u_sat[..., 0:3] * (1.0 / scenario.mass)
+    da = a - lqr_reference(scenario).accel(x)
+    lqr = -(da * da * B.const(da, scenario.M)).sum(-1)
+
+    q_err = attitude_error(x_next[..., 6:10], scenario.q_des)
+    alpha = B.concat([2.0 * q_err[..., 1:4], x_next[..., 10:13]])
+    attitude = -(alpha * alpha * B.const(alpha, scenario.Q)).sum(-1)
+
+    control = -(u_sat * u_sat * B.const(u_sat, scenario.P)).sum(-1)
+
+    r_p, _ = port_state(x_next, scenario)
+    dist = B.sqrt((r_p * r_p).sum(-1))
+    hit = collided(x_next, scenario)
+    penalty = scenario.c * B.sin((0.5 * np.pi / scenario.r_col) * dist)
+    collision = B.where(hit, -penalty, penalty * 0.0)
+
+    if is_docked is None:
+        is_docked = docked(x_next, scenario)
+    dock = B.where(is_docked, B.const(dist, scenario.d) + dist * 0.0, dist * 0.0)
+    return {"lqr": lqr, "attitude": attitude, "control": control, "collision": collision, "dock": dock}
+
+
+def split_rewards(terms: dict[str, Any]) -> tuple[Any, Any]:
+    """(r1, r2): the shaping stream and the docking-bonus stream."""
+    r1 = terms["lqr"] + terms["attitude"] + terms["control"] + terms["collision"]
+    return r1, terms["dock"]

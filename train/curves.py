@@ -1,0 +1,66 @@
+"""Training-curve figures like the paper's two learning figures (PNG, matplotlib Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
+    """learning_scores.png (mean score and its terms per batch) and learning_kl.png (KL, clip, max std)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [h for h in history if "score" in h]
+    if not rows:
+        return []
+    ep = [h["episodes"] for h in rows]
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(ep, [h["score"] for h in rows], label="total score", color="k", lw=1.5)
+    for key, label in (("score_lqr", "LQR reference"), ("score_attitude", "attitude"),
+                       ("score_control", "control"), ("score_dock", "docking bonus"),
+                       ("score_collision", "collision")):
+        ax.plot(ep, [h[key] for h in rows], label=label, lw=1)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("mean score per batch (sum of rewards)")
+    ax.set_yscale("symlog", linthresh=100)
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    edge = [(h["episodes"], h["edge_docks"]) for h in history if "edge_docks" in h]
+    if edge:
+        ax2.plot([e[0] for e in edge], [e[1] for e in edge], color="tab:purple", ls=":", lw=1, label="edge-case docks")
+        ax2.set_ylabel("edge-case docks (of 128)")
+        ax2.set_ylim(0, 130)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower right")
+    ax.set_title("Mean score per training batch, with its reward terms")
+    fig.tight_layout()
+    p = out / "learning_scores.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axs = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    epa = [h["episodes"] for h in history]
+    axs[0].semilogy(epa, [max(h["kl"], 1e-8) for h in history], lw=1)
+    axs[0].set_ylabel("KL divergence")
+    axs[1].plot(epa, [h["clip"] for h in history], lw=1, label="clip epsilon")
+    axs[1].set_ylabel("PPO clip epsilon")
+    axs[2].semilogy(epa, [h["max_action_std"] ** 2 for h in history], lw=1)
+    axs[2].set_ylabel("max action variance")
+    axs[2].set_xlabel("training episodes")
+    for a in axs:
+        a.grid(alpha=0.3)
+    axs[0].set_title("KL divergence, clip parameter and maximum action variance")
+    fig.tight_layout()
+    p = out / "learning_kl.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    paths.append(p)
+    return paths

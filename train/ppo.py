@@ -1,0 +1,397 @@
+"""PPO for the docking policy, readable top to bottom (after CleanRL's ppo_continuous_action.py).
+
+One update = collect a rollout from the vectorised env -> two-stream GAE -> minibatch epochs with the
+clipped surrogate -> deterministic test on the 128 edge cases -> keep the best policy -> log/checkpoint.
+
+The paper's choices, and where rpod departs from them (each a [train] key):
+
+* Gaussian policy with a state-independent learned log-std; networks of the paper's sizes (networks.py).
+* Inputs scaled by a running mean/std of visited states, frozen into the checkpoint (normalizer.py).
+* Two discount factors: r1 (shaping) with gamma1 = 0.98 and r2 (docking bonus) with gamma2 = 0.995, each
+  with its own value head; the advantage is the sum of the two streams' advantages (paper eq.
+  doublediscountadv). The paper uses Monte-Carlo returns; rpod uses GAE (gae_lambda) per stream.
+* Learning rate and clip parameter adapted to hold a target KL (paper: KL_des = 0.001 over 128-episode
+  batches; rpod adapts after every minibatch, as rsl_rl does, with kl_target = 0.01).
+* Collisions are penalised and never end an episode; episodes end on docking or at 150 s. Time-limit
+  truncation bootstraps the value of the last state (the time is not observed, so it is not a terminal).
+* After every update a deterministic test on the 128 edge cases keeps the best policy (most docks, ties to
+  the higher mean score).
+* Not in the paper: many parallel envs and short rollouts (num_envs x rollout_steps samples per update),
+  minibatch epochs, advantage normalisation, gradient-norm clipping, value targets scaled by a running std
+  of returns per stream.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rpod.config import Scenario
+from rpod.fileio import write_text_atomic
+from rpod.plant import collided, docked, step
+from rpod.reward import TERMS, reward_terms, split_rewards
+from rpod.train.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, atomic_save, load_file
+from rpod.train.config import TrainConfig
+from rpod.train.networks import Actor, Critic
+from rpod.train.normalizer import RunningNormalizer
+from rpod.train.vec_env import TorchVecEnv, edge_case_states
+
+OBS_DIM, ACT_DIM = 13, 6
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def machine_description() -> str:
+    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, {platform.system()}".strip()
+
+
+def gae(rewards: torch.Tensor, values: torch.Tensor, last_value: torch.Tensor, dones: torch.Tensor,
+        gamma: float, lam: float) -> torch.Tensor:
+    """Generalised advantage estimates (T, N) for one reward stream.
+
+    `rewards` already include gamma * V(final state) at truncated steps; `dones` marks steps after which
+    the next observation belongs to a new episode (docked or truncated), cutting the recursion there.
+    """
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    next_adv = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(T)):
+        live = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_value * live - values[t]
+        next_adv = delta + gamma * lam * live * next_adv
+        adv[t] = next_adv
+        next_value = values[t]
+    return adv
+
+
+def gaussian_kl(mu_old: torch.Tensor, std_old: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """KL(old || new) of diagonal Gaussians, summed over action dims, averaged over the batch."""
+    kl = torch.log(std / std_old) + (std_old ** 2 + (mu_old - mu) ** 2) / (2.0 * std ** 2) - 0.5
+    return kl.sum(-1).mean()
+
+
+@dataclass
+class Rollout:
+    z: torch.Tensor        # (T, N, 13) normalised observations
+    act: torch.Tensor      # (T, N, 6) sampled actions
+    logp: torch.Tensor     # (T, N)
+    mu: torch.Tensor       # (T, N, 6) policy mean at collection
+    values: torch.Tensor   # (T, N, 2) value estimates (return units)
+    r: torch.Tensor        # (T, N, 2) rewards per stream (+ truncation bootstrap)
+    dones: torch.Tensor    # (T, N)
+    last_value: torch.Tensor  # (N, 2)
+    raw_obs: torch.Tensor  # (T, N, 13) for the normaliser update
+
+
+class PPOTrainer:
+    def __init__(self, scenario: Scenario, cfg: TrainConfig, run_dir: str | Path, seed: int = 0) -> None:
+        self.sc, self.cfg, self.seed = scenario, cfg, seed
+        self.run_dir = Path(run_dir)
+        torch.manual_seed(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.env = TorchVecEnv(scenario, cfg.num_envs, seed=seed, range_name="train")
+        self.actor = Actor(OBS_DIM, ACT_DIM, list(cfg.policy_hidden), cfg.init_log_std)
+        self.critic = Critic(OBS_DIM, list(cfg.value_hidden), heads=2)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, eps=1e-5)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, eps=1e-5)
+        self.obs_norm = RunningNormalizer(OBS_DIM, clip=cfg.obs_clip)
+        self.ret_norm = RunningNormalizer(2, clip=1e9)
+        self.gammas = (scenario.gamma1, scenario.gamma2)
+        self.lr, self.clip = cfg.lr_actor, cfg.clip_eps
+        self.obs = self.env.reset_all()
+        self.obs_norm.update(self.obs)  # start from the statistics of the initial-condition range
+        self.env_steps = 0
+        self.updates = 0
+        self.wall_time = 0.0
+        self.best = {"docks": -1, "score": -math.inf, "update": -1, "env_steps": 0}
+        self.history: list[dict] = []
+        self.edge_x0 = edge_case_states(scenario)
+
+    # ---------------------------------------------------------------- rollout
+    @torch.no_grad()
+    def values_of(self, z: torch.Tensor) -> torch.Tensor:
+        return self.critic(z).to(torch.float64) * self.ret_norm.std
+
+    @torch.no_grad()
+    def collect(self) -> tuple[Rollout, dict]:
+        T, N = self.cfg.rollout_steps, self.cfg.num_envs
+        z_buf = torch.zeros(T, N, OBS_DIM)
+        raw = torch.zeros(T, N, OBS_DIM, dtype=torch.float64)
+        act = torch.zeros(T, N, ACT_DIM)
+        logp = torch.zeros(T, N)
+        mu_buf = torch.zeros(T, N, ACT_DIM)
+        values = torch.zeros(T, N, 2, dtype=torch.float64)
+        rew = torch.zeros(T, N, 2, dtype=torch.float64)
+        dones = torch.zeros(T, N, dtype=torch.float64)
+        finished: dict[str, list[torch.Tensor]] = {}
+        g = torch.tensor(self.gammas, dtype=torch.float64)
+        std = self.actor.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+        for t in range(T):
+            z = self.obs_norm.normalize(self.obs)
+            mu = self.actor(z)
+            a = mu + std * torch.randn(mu.shape, generator=self.gen)
+            z_buf[t], raw[t], act[t], mu_buf[t] = z, self.obs, a, mu
+            logp[t] = torch.distributions.Normal(mu, std).log_prob(a).sum(-1)
+            values[t] = self.values_of(z)
+            res = self.env.step(a)
+            rew[t, :, 0], rew[t, :, 1] = res.r1, res.r2
+            if bool(res.truncated.any()):
+                idx = torch.nonzero(res.truncated).squeeze(1)
+                rew[t, idx] += g * self.values_of(self.obs_norm.normalize(res.final_obs[idx]))
+            dones[t] = (res.terminated | res.truncated).to(torch.float64)
+            for k, v in res.episodes.items():
+                finished.setdefault(k, []).append(v)
+            self.obs = res.obs
+        last_value = self.values_of(self.obs_norm.normalize(self.obs))
+        self.env_steps += T * N
+        ep = {k: torch.cat(v) for k, v in finished.items()}
+        return Rollout(z_buf, act, logp, mu_buf, values, rew, dones, last_value, raw), ep
+
+    # ---------------------------------------------------------------- update
+    def update(self, ro: Rollout) -> dict:
+        cfg = self.cfg
+        lam = cfg.gae_lambda
+        adv_streams = [gae(ro.r[..., i], ro.values[..., i], ro.last_value[:, i], ro.dones, self.gammas[i], lam)
+                       for i in range(2)]
+        returns = torch.stack([adv_streams[i] + ro.values[..., i] for i in range(2)], -1)
+        advantages = (adv_streams[0] + adv_streams[1]).reshape(-1).to(torch.float32)
+        self.ret_norm.update(returns.reshape(-1, 2))
+        targets = (returns.reshape(-1, 2) / self.ret_norm.std).to(torch.float32)
+
+        z = ro.z.reshape(-1, OBS_DIM)
+        act = ro.act.reshape(-1, ACT_DIM)
+        logp_old = ro.logp.reshape(-1)
+        mu_old = ro.mu.reshape(-1, ACT_DIM)
+        std_old = self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().expand_as(mu_old)
+        B = z.shape[0]
+        mb = B // cfg.minibatches
+        stats = {"kl": [], "clipfrac": [], "pg_loss": [], "v_loss": [], "entropy": []}
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(B, generator=self.gen)
+            for k in range(cfg.minibatches):
+                i = perm[k * mb:(k + 1) * mb]
+                mu = self.actor(z[i])
+                std = self.actor.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp().expand_as(mu)
+                dist = torch.distributions.Normal(mu, std)
+                logp = dist.log_prob(act[i]).sum(-1)
+                with torch.no_grad():  # adapt lr and clip to hold the KL target (paper), before stepping
+                    kl = float(gaussian_kl(mu_old[i], std_old[i], mu, std))
+                    if kl > 2.0 * cfg.kl_target:
+                        self.lr = max(self.lr / cfg.adapt_factor, cfg.lr_min)
+                        self.clip = max(self.clip / cfg.adapt_factor, cfg.clip_eps_min)
+                    elif kl < 0.5 * cfg.kl_target:
+                        self.lr = min(self.lr * cfg.adapt_factor, cfg.lr_max)
+                        self.clip = min(self.clip * cfg.adapt_factor, cfg.clip_eps_max)
+                    for group in self.opt_actor.param_groups:
+                        group["lr"] = self.lr
+                a = advantages[i]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                ratio = torch.exp(logp - logp_old[i])
+                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - self.clip, 1 + self.clip)).mean()
+                entropy = dist.entropy().sum(-1).mean()
+                loss_pi = pg_loss - cfg.ent_coef * entropy
+                self.opt_actor.zero_grad()
+                loss_pi.backward()
+                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                self.opt_actor.step()
+
+                v = self.critic(z[i])
+                v_loss = 0.5 * ((v - targets[i]) ** 2).sum(-1).mean()
+                self.opt_critic.zero_grad()
+                (cfg.vf_coef * v_loss).backward()
+                torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                self.opt_critic.step()
+
+                stats["kl"].append(kl)
+                stats["clipfrac"].append(float(((ratio - 1).abs() > self.clip).float().mean()))
+                stats["pg_loss"].append(float(pg_loss.detach()))
+                stats["v_loss"].append(float(v_loss.detach()))
+                stats["entropy"].append(float(entropy.detach()))
+        self.obs_norm.update(ro.raw_obs)
+        self.updates += 1
+        return {k: float(np.mean(v)) for k, v in stats.items()}
+
+    # ---------------------------------------------------------------- selection test
+    @torch.no_grad()
+    def edge_test(self) -> dict:
+        """Deterministic mean action on the 128 edge cases for a test episode (250 s)."""
+        sc = self.sc
+        x = self.edge_x0.clone()
+        n = x.shape[0]
+        active = torch.ones(n, dtype=torch.bool)
+        score = torch.zeros(n, dtype=torch.float64)
+        hit = torch.zeros(n, dtype=torch.bool)
+        limit = torch.tensor(sc.action_limit)
+        for _ in range(sc.test_steps):
+            idx = torch.nonzero(active).squeeze(1)
+            if idx.numel() == 0:
+                break
+            xa = x[idx]
+            u = self.actor(self.obs_norm.normalize(xa)).to(torch.float64).clamp(-1, 1) * limit
+            xn = step(xa, u, sc.dt, sc)
+            is_docked = docked(xn, sc)
+            r1, r2 = split_rewards(reward_terms(xa, u, xn, sc, is_docked))
+            score[idx] += r1 + r2
+            hit[idx] |= collided(xn, sc)
+            x[idx] = xn
+            active[idx[is_docked]] = False
+        docks = int((~active).sum())
+        return {"docks": docks, "score": float(score.mean()), "collided": int(hit.sum())}
+
+    # ---------------------------------------------------------------- files
+    def policy_payload(self, edge: dict | None = None) -> dict:
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "actor": {k: v.detach().clone() for k, v in self.actor.state_dict().items()},
+            "normalizer": self.obs_norm.state_dict(),
+            "action_limit": torch.tensor(self.sc.action_limit),
+            "obs_dim": OBS_DIM,
+            "act_dim": ACT_DIM,
+            "policy_hidden": list(self.cfg.policy_hidden),
+            "scenario": {"name": self.sc.name, "hash": self.sc.hash, "table": self.sc.table},
+            "meta": {
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "wall_time_s": self.wall_time,
+                "seed": self.seed,
+                "train_config": self.cfg.to_dict(),
+                "edge_test": edge or {},
+                "git_commit": _git_commit(),
+                "torch": torch.__version__,
+                "machine": machine_description(),
+            },
+        }
+
+    def save_checkpoint(self) -> None:
+        payload = self.policy_payload()
+        payload["train_state"] = {
+            "critic": self.critic.state_dict(),
+            "opt_actor": self.opt_actor.state_dict(),
+            "opt_critic": self.opt_critic.state_dict(),
+            "ret_norm": self.ret_norm.state_dict(),
+            "env": self.env.state_dict(),
+            "obs": self.obs.clone(),
+            "gen": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "lr": self.lr,
+            "clip": self.clip,
+            "best": dict(self.best),
+            "history": self.history,
+        }
+        atomic_save(payload, self.run_dir / "checkpoint.pt")
+
+    def load_checkpoint(self, path: str | Path) -> None:
+        obj = load_file(path)
+        if obj["scenario"]["hash"] != self.sc.hash:
+            raise CheckpointError(f"{path}: trained on scenario hash {obj['scenario']['hash']}, "
+                                  f"this config has {self.sc.hash}: refusing to resume")
+        if "train_state" not in obj:
+            raise CheckpointError(f"{path}: a policy file, not a training checkpoint (no train_state)")
+        ts = obj["train_state"]
+        self.actor.load_state_dict(obj["actor"])
+        self.obs_norm.load_state_dict(obj["normalizer"])
+        self.critic.load_state_dict(ts["critic"])
+        self.opt_actor.load_state_dict(ts["opt_actor"])
+        self.opt_critic.load_state_dict(ts["opt_critic"])
+        self.ret_norm.load_state_dict(ts["ret_norm"])
+        self.env.load_state_dict(ts["env"])
+        self.obs = ts["obs"].clone()
+        self.gen.set_state(ts["gen"])
+        torch.set_rng_state(ts["torch_rng"])
+        self.lr, self.clip = float(ts["lr"]), float(ts["clip"])
+        self.best = dict(ts["best"])
+        self.history = list(ts["history"])
+        meta = obj["meta"]
+        self.env_steps, self.updates, self.wall_time = meta["env_steps"], meta["updates"], meta["wall_time_s"]
+
+    def write_history(self) -> None:
+        write_text_atomic(self.run_dir / "history.json", json.dumps(self.history))
+
+    # ---------------------------------------------------------------- main loop
+    def train(self, total_steps: int, progress: bool = True, tensorboard: bool = True) -> dict:
+        cfg = self.cfg
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        writer = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.updates)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total_steps, initial=min(self.env_steps, total_steps), unit="step",
+                       unit_scale=True, desc="ppo", dynamic_ncols=True)
+        episodes_total = int(self.history[-1]["episodes"]) if self.history else 0
+        while self.env_steps + cfg.batch_size <= total_steps:
+            t0 = time.perf_counter()
+            ro, ep = self.collect()
+            t_roll = time.perf_counter() - t0
+            st = self.update(ro)
+            edge = self.edge_test() if self.updates % cfg.edge_test_every == 0 else None
+            if edge is not None and (edge["docks"], edge["score"]) > (self.best["docks"], self.best["score"]):
+                self.best = {"docks": edge["docks"], "score": edge["score"], "update": self.updates,
+                             "env_steps": self.env_steps}
+                atomic_save(self.policy_payload(edge), self.run_dir / "policy.pt")
+            dt_update = time.perf_counter() - t0
+            self.wall_time += dt_update
+            n_ep = int(ep["length"].numel()) if ep else 0
+            episodes_total += n_ep
+            row = {
+                "update": self.updates, "env_steps": self.env_steps, "episodes": episodes_total,
+                "wall_time_s": self.wall_time, "sps": cfg.batch_size / dt_update,
+                "rollout_sps": cfg.batch_size / t_roll,
+                "lr": self.lr, "clip": self.clip,
+                "max_action_std": float(self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().max()),
+                **st,
+            }
+            if n_ep:
+                row["score"] = float(sum(ep[k] for k in TERMS).mean())
+                for k in TERMS:
+                    row[f"score_{k}"] = float(ep[k].mean())
+                row["train_dock_rate"] = float(ep["docked"].float().mean())
+                row["episode_len"] = float(ep["length"].float().mean())
+            if edge is not None:
+                row.update({"edge_docks": edge["docks"], "edge_score": edge["score"],
+                            "edge_collided": edge["collided"]})
+            row["best_docks"] = self.best["docks"]
+            self.history.append(row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k != "update":
+                        writer.add_scalar(f"train/{k}", v, self.env_steps)
+            if bar is not None:
+                bar.update(cfg.batch_size)
+                bar.set_postfix(edge=row.get("edge_docks", "-"), best=self.best["docks"],
+                                score=f"{row.get('score', float('nan')):.0f}", kl=f"{st['kl']:.4f}",
+                                dock=f"{row.get('train_dock_rate', 0):.2f}", refresh=False)
+            if self.updates % cfg.checkpoint_every == 0:
+                self.save_checkpoint()
+                self.write_history()
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        self.save_checkpoint()
+        self.write_history()
+        return {"env_steps": self.env_steps, "updates": self.updates, "wall_time_s": self.wall_time,
+                "best": self.best, "run_dir": str(self.run_dir)}
