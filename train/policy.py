@@ -28,7 +28,7 @@ class DeployedPolicy(nn.Module):
         self.actor = build_actor(bundle).mean_net
         n = len(bundle.obs_mean)
         w_ref = torch.zeros(n, 1)
-        w_ref[6:10, 0] = torch.as_tensor(np.asarray(q_ref), dtype=torch.float32)
+        w_ref[6:10, 0] = torch.tensor(np.array(q_ref), dtype=torch.float32)
         flip = torch.ones(n)
         flip[6:10] = -1.0
         self.register_buffer("w_ref", w_ref)

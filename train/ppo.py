@@ -31,6 +31,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Protocol
 
 import numpy as np
 import torch
@@ -43,9 +44,8 @@ from rpod.train.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, atomi
 from rpod.train.config import TrainConfig
 from rpod.train.networks import Actor, Critic
 from rpod.train.normalizer import RunningNormalizer
-from rpod.train.vec_env import TorchVecEnv, edge_case_states
+from rpod.train.vec_env import StepResult, TorchVecEnv, edge_case_states
 
-OBS_DIM, ACT_DIM = 13, 6
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 
 
@@ -101,20 +101,44 @@ class Rollout:
     raw_obs: torch.Tensor  # (T, N, 13) for the normaliser update
 
 
+class VecEnv(Protocol):
+    """What the trainer needs of an environment batch (TorchVecEnv, or a toy task in the tests)."""
+
+    n: int
+    obs_dim: int
+    act_dim: int
+
+    def reset_all(self) -> torch.Tensor: ...
+    def step(self, action: torch.Tensor) -> StepResult: ...
+    def state_dict(self) -> dict: ...
+    def load_state_dict(self, s: dict) -> None: ...
+
+
+Evaluator = Callable[[Actor, RunningNormalizer], dict]
+
+
 class PPOTrainer:
-    def __init__(self, scenario: Scenario, cfg: TrainConfig, run_dir: str | Path, seed: int = 0) -> None:
+    """PPO on any two-stream VecEnv. `evaluate` (the selection test) returns at least {"docks", "score"};
+    `scenario` identifies what the policy was trained on in the files it writes."""
+
+    def __init__(self, env: VecEnv, cfg: TrainConfig, run_dir: str | Path, gammas: tuple[float, float],
+                 seed: int = 0, evaluate: Evaluator | None = None, scenario: Scenario | None = None,
+                 action_limit: np.ndarray | None = None) -> None:
         self.sc, self.cfg, self.seed = scenario, cfg, seed
         self.run_dir = Path(run_dir)
         torch.manual_seed(seed)
         self.gen = torch.Generator().manual_seed(seed)
-        self.env = TorchVecEnv(scenario, cfg.num_envs, seed=seed, range_name="train")
-        self.actor = Actor(OBS_DIM, ACT_DIM, list(cfg.policy_hidden), cfg.init_log_std)
-        self.critic = Critic(OBS_DIM, list(cfg.value_hidden), heads=2)
+        self.env = env
+        self.obs_dim, self.act_dim = env.obs_dim, env.act_dim
+        self.evaluate = evaluate
+        self.action_limit = np.ones(env.act_dim) if action_limit is None else np.asarray(action_limit)
+        self.actor = Actor(env.obs_dim, env.act_dim, list(cfg.policy_hidden), cfg.init_log_std)
+        self.critic = Critic(env.obs_dim, list(cfg.value_hidden), heads=2)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, eps=1e-5)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, eps=1e-5)
-        self.obs_norm = RunningNormalizer(OBS_DIM, clip=cfg.obs_clip)
+        self.obs_norm = RunningNormalizer(env.obs_dim, clip=cfg.obs_clip)
         self.ret_norm = RunningNormalizer(2, clip=1e9)
-        self.gammas = (scenario.gamma1, scenario.gamma2)
+        self.gammas = gammas
         self.lr, self.clip = cfg.lr_actor, cfg.clip_eps
         self.obs = self.env.reset_all()
         self.obs_norm.update(self.obs)  # start from the statistics of the initial-condition range
@@ -123,7 +147,6 @@ class PPOTrainer:
         self.wall_time = 0.0
         self.best = {"docks": -1, "score": -math.inf, "update": -1, "env_steps": 0}
         self.history: list[dict] = []
-        self.edge_x0 = edge_case_states(scenario)
 
     # ---------------------------------------------------------------- rollout
     @torch.no_grad()
@@ -133,11 +156,11 @@ class PPOTrainer:
     @torch.no_grad()
     def collect(self) -> tuple[Rollout, dict]:
         T, N = self.cfg.rollout_steps, self.cfg.num_envs
-        z_buf = torch.zeros(T, N, OBS_DIM)
-        raw = torch.zeros(T, N, OBS_DIM, dtype=torch.float64)
-        act = torch.zeros(T, N, ACT_DIM)
+        z_buf = torch.zeros(T, N, self.obs_dim)
+        raw = torch.zeros(T, N, self.obs_dim, dtype=torch.float64)
+        act = torch.zeros(T, N, self.act_dim)
         logp = torch.zeros(T, N)
-        mu_buf = torch.zeros(T, N, ACT_DIM)
+        mu_buf = torch.zeros(T, N, self.act_dim)
         values = torch.zeros(T, N, 2, dtype=torch.float64)
         rew = torch.zeros(T, N, 2, dtype=torch.float64)
         dones = torch.zeros(T, N, dtype=torch.float64)
@@ -176,10 +199,10 @@ class PPOTrainer:
         self.ret_norm.update(returns.reshape(-1, 2))
         targets = (returns.reshape(-1, 2) / self.ret_norm.std).to(torch.float32)
 
-        z = ro.z.reshape(-1, OBS_DIM)
-        act = ro.act.reshape(-1, ACT_DIM)
+        z = ro.z.reshape(-1, self.obs_dim)
+        act = ro.act.reshape(-1, self.act_dim)
         logp_old = ro.logp.reshape(-1)
-        mu_old = ro.mu.reshape(-1, ACT_DIM)
+        mu_old = ro.mu.reshape(-1, self.act_dim)
         std_old = self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().expand_as(mu_old)
         B = z.shape[0]
         mb = B // cfg.minibatches
@@ -229,33 +252,6 @@ class PPOTrainer:
         self.updates += 1
         return {k: float(np.mean(v)) for k, v in stats.items()}
 
-    # ---------------------------------------------------------------- selection test
-    @torch.no_grad()
-    def edge_test(self) -> dict:
-        """Deterministic mean action on the 128 edge cases for a test episode (250 s)."""
-        sc = self.sc
-        x = self.edge_x0.clone()
-        n = x.shape[0]
-        active = torch.ones(n, dtype=torch.bool)
-        score = torch.zeros(n, dtype=torch.float64)
-        hit = torch.zeros(n, dtype=torch.bool)
-        limit = torch.tensor(sc.action_limit)
-        for _ in range(sc.test_steps):
-            idx = torch.nonzero(active).squeeze(1)
-            if idx.numel() == 0:
-                break
-            xa = x[idx]
-            u = self.actor(self.obs_norm.normalize(xa)).to(torch.float64).clamp(-1, 1) * limit
-            xn = step(xa, u, sc.dt, sc)
-            is_docked = docked(xn, sc)
-            r1, r2 = split_rewards(reward_terms(xa, u, xn, sc, is_docked))
-            score[idx] += r1 + r2
-            hit[idx] |= collided(xn, sc)
-            x[idx] = xn
-            active[idx[is_docked]] = False
-        docks = int((~active).sum())
-        return {"docks": docks, "score": float(score.mean()), "collided": int(hit.sum())}
-
     # ---------------------------------------------------------------- files
     def policy_payload(self, edge: dict | None = None) -> dict:
         return {
@@ -263,11 +259,12 @@ class PPOTrainer:
             "format_version": FORMAT_VERSION,
             "actor": {k: v.detach().clone() for k, v in self.actor.state_dict().items()},
             "normalizer": self.obs_norm.state_dict(),
-            "action_limit": torch.tensor(self.sc.action_limit),
-            "obs_dim": OBS_DIM,
-            "act_dim": ACT_DIM,
+            "action_limit": torch.tensor(self.action_limit, dtype=torch.float64),
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
             "policy_hidden": list(self.cfg.policy_hidden),
-            "scenario": {"name": self.sc.name, "hash": self.sc.hash, "table": self.sc.table},
+            "scenario": ({"name": self.sc.name, "hash": self.sc.hash, "table": self.sc.table}
+                         if self.sc is not None else {"name": "custom", "hash": "none", "table": {}}),
             "meta": {
                 "env_steps": self.env_steps,
                 "updates": self.updates,
@@ -276,7 +273,7 @@ class PPOTrainer:
                 "train_config": self.cfg.to_dict(),
                 "edge_test": edge or {},
                 "git_commit": _git_commit(),
-                "torch": torch.__version__,
+                "torch": str(torch.__version__),
                 "machine": machine_description(),
             },
         }
@@ -301,9 +298,10 @@ class PPOTrainer:
 
     def load_checkpoint(self, path: str | Path) -> None:
         obj = load_file(path)
-        if obj["scenario"]["hash"] != self.sc.hash:
+        own = self.sc.hash if self.sc is not None else "none"
+        if obj["scenario"]["hash"] != own:
             raise CheckpointError(f"{path}: trained on scenario hash {obj['scenario']['hash']}, "
-                                  f"this config has {self.sc.hash}: refusing to resume")
+                                  f"this config has {own}: refusing to resume")
         if "train_state" not in obj:
             raise CheckpointError(f"{path}: a policy file, not a training checkpoint (no train_state)")
         ts = obj["train_state"]
@@ -347,7 +345,8 @@ class PPOTrainer:
             ro, ep = self.collect()
             t_roll = time.perf_counter() - t0
             st = self.update(ro)
-            edge = self.edge_test() if self.updates % cfg.edge_test_every == 0 else None
+            due = self.evaluate is not None and self.updates % cfg.edge_test_every == 0
+            edge = self.evaluate(self.actor, self.obs_norm) if due else None
             if edge is not None and (edge["docks"], edge["score"]) > (self.best["docks"], self.best["score"]):
                 self.best = {"docks": edge["docks"], "score": edge["score"], "update": self.updates,
                              "env_steps": self.env_steps}
@@ -365,14 +364,14 @@ class PPOTrainer:
                 **st,
             }
             if n_ep:
-                row["score"] = float(sum(ep[k] for k in TERMS).mean())
-                for k in TERMS:
+                present = [k for k in TERMS if k in ep]
+                row["score"] = float(sum(ep[k] for k in present).mean())
+                for k in present:
                     row[f"score_{k}"] = float(ep[k].mean())
                 row["train_dock_rate"] = float(ep["docked"].float().mean())
                 row["episode_len"] = float(ep["length"].float().mean())
             if edge is not None:
-                row.update({"edge_docks": edge["docks"], "edge_score": edge["score"],
-                            "edge_collided": edge["collided"]})
+                row.update({f"edge_{k}": v for k, v in edge.items()})
             row["best_docks"] = self.best["docks"]
             self.history.append(row)
             if writer is not None:
@@ -395,3 +394,41 @@ class PPOTrainer:
         self.write_history()
         return {"env_steps": self.env_steps, "updates": self.updates, "wall_time_s": self.wall_time,
                 "best": self.best, "run_dir": str(self.run_dir)}
+
+
+def edge_case_evaluator(scenario: Scenario) -> Evaluator:
+    """The paper's selection test: deterministic mean action on the 128 edge cases for a test episode."""
+    x0 = edge_case_states(scenario)
+    limit = torch.tensor(scenario.action_limit)
+
+    @torch.no_grad()
+    def evaluate(actor: Actor, obs_norm: RunningNormalizer) -> dict:
+        sc = scenario
+        x = x0.clone()
+        n = x.shape[0]
+        active = torch.ones(n, dtype=torch.bool)
+        score = torch.zeros(n, dtype=torch.float64)
+        hit = torch.zeros(n, dtype=torch.bool)
+        for _ in range(sc.test_steps):
+            idx = torch.nonzero(active).squeeze(1)
+            if idx.numel() == 0:
+                break
+            xa = x[idx]
+            u = actor(obs_norm.normalize(xa)).to(torch.float64).clamp(-1, 1) * limit
+            xn = step(xa, u, sc.dt, sc)
+            is_docked = docked(xn, sc)
+            r1, r2 = split_rewards(reward_terms(xa, u, xn, sc, is_docked))
+            score[idx] += r1 + r2
+            hit[idx] |= collided(xn, sc)
+            x[idx] = xn
+            active[idx[is_docked]] = False
+        return {"docks": int((~active).sum()), "score": float(score.mean()), "collided": int(hit.sum())}
+
+    return evaluate
+
+
+def docking_trainer(scenario: Scenario, cfg: TrainConfig, run_dir: str | Path, seed: int = 0) -> PPOTrainer:
+    """PPO on the vectorised docking env from the training range, with the edge-case selection test."""
+    env = TorchVecEnv(scenario, cfg.num_envs, seed=seed, range_name="train")
+    return PPOTrainer(env, cfg, run_dir, (scenario.gamma1, scenario.gamma2), seed=seed,
+                      evaluate=edge_case_evaluator(scenario), scenario=scenario, action_limit=scenario.action_limit)

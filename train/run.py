@@ -9,7 +9,7 @@ import torch
 from rpod.config import ConfigError, load_scenario
 from rpod.train.config import train_config_from_table
 from rpod.train.curves import plot_training
-from rpod.train.ppo import PPOTrainer
+from rpod.train.ppo import docking_trainer
 
 
 def run_training(config: str | Path, out: str | Path, resume: bool = False, total_steps: int | None = None,
@@ -23,7 +23,7 @@ def run_training(config: str | Path, out: str | Path, resume: bool = False, tota
     ckpt = out / "checkpoint.pt"
     if ckpt.exists() and not resume:
         raise ConfigError(f"{out} already holds a training run: pass --resume to continue it, or choose a new --out")
-    trainer = PPOTrainer(sc, cfg, out, seed=seed)
+    trainer = docking_trainer(sc, cfg, out, seed=seed)
     if resume:
         if not ckpt.exists():
             raise ConfigError(f"--resume: no checkpoint at {ckpt}")

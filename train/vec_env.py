@@ -38,6 +38,7 @@ class TorchVecEnv:
                  episode_steps: int | None = None) -> None:
         self.sc = scenario
         self.n = num_envs
+        self.obs_dim, self.act_dim = 13, 6
         self.range_name = range_name
         self.max_steps = scenario.train_steps if episode_steps is None else episode_steps
         self.rng = np.random.default_rng(seed)

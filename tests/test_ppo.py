@@ -1,0 +1,105 @@
+"""PPO: it learns a small control task, resumes exactly, and its pieces match hand computations."""
+
+import numpy as np
+import pytest
+import torch
+
+from rpod.train.config import train_config_from_table
+from rpod.train.normalizer import RunningNormalizer
+from rpod.train.ppo import PPOTrainer, gae, gaussian_kl
+from toy_env import DoubleIntegratorEnv, evaluate_return
+
+TOY = dict(num_envs=64, rollout_steps=32, epochs=4, minibatches=4, policy_hidden=[32, 32], value_hidden=[32, 32],
+           init_log_std=-0.7, kl_target=0.02, lr_actor=1e-3, edge_test_every=1, checkpoint_every=2, obs_clip=10.0)
+
+
+def toy_trainer(tmp_path, seed=0, evaluate=None):
+    cfg = train_config_from_table({}, **TOY)
+    env = DoubleIntegratorEnv(cfg.num_envs, seed)
+    return PPOTrainer(env, cfg, tmp_path, gammas=(0.95, 0.99), seed=seed, evaluate=evaluate)
+
+
+def test_ppo_learns_the_double_integrator(tmp_path):
+    torch.set_num_threads(1)
+    tr = toy_trainer(tmp_path / "run")
+    before = evaluate_return(tr.actor, tr.obs_norm)
+    tr.train(total_steps=64 * 32 * 60, progress=False, tensorboard=False)
+    after = evaluate_return(tr.actor, tr.obs_norm)
+    # untrained: about -60; a policy that brings the mass to rest near the origin scores well above -15
+    assert before < -30
+    assert after > -15, (before, after)
+
+
+def _strip_timing(rows):
+    return [{k: v for k, v in r.items() if k not in ("wall_time_s", "sps", "rollout_sps")} for r in rows]
+
+
+def test_resume_equals_one_run(tmp_path):
+    torch.set_num_threads(1)
+    ev = lambda actor, norm: {"docks": 0, "score": evaluate_return(actor, norm, n=16)}  # noqa: E731
+    batch = 64 * 32
+    a = toy_trainer(tmp_path / "a", seed=3, evaluate=ev)
+    a.train(total_steps=5 * batch, progress=False, tensorboard=False)
+
+    b = toy_trainer(tmp_path / "b", seed=3, evaluate=ev)
+    b.train(total_steps=3 * batch, progress=False, tensorboard=False)
+    c = toy_trainer(tmp_path / "c", seed=3, evaluate=ev)  # a fresh process would build it the same way
+    c.load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    c.run_dir = tmp_path / "b"
+    c.train(total_steps=5 * batch, progress=False, tensorboard=False)
+
+    for k, v in a.actor.state_dict().items():
+        torch.testing.assert_close(c.actor.state_dict()[k], v, rtol=0, atol=0)
+    for k, v in a.critic.state_dict().items():
+        torch.testing.assert_close(c.critic.state_dict()[k], v, rtol=0, atol=0)
+    assert _strip_timing(c.history) == _strip_timing(a.history)
+    assert (c.lr, c.clip, c.env_steps, c.updates) == (a.lr, a.clip, a.env_steps, a.updates)
+
+
+def test_two_discount_returns_by_hand():
+    # one env, three steps, episode ends (docked) after the third
+    r1 = torch.tensor([[1.0], [2.0], [3.0]], dtype=torch.float64)
+    r2 = torch.tensor([[0.0], [0.0], [10.0]], dtype=torch.float64)
+    zeros = torch.zeros(3, 1, dtype=torch.float64)
+    dones = torch.tensor([[0.0], [0.0], [1.0]], dtype=torch.float64)
+    last = torch.tensor([123.0], dtype=torch.float64)  # must be ignored: the episode ended
+    a1 = gae(r1, zeros, last, dones, gamma=0.5, lam=1.0)
+    a2 = gae(r2, zeros, last, dones, gamma=0.9, lam=1.0)
+    torch.testing.assert_close(a1[:, 0], torch.tensor([1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3.0], dtype=torch.float64))
+    torch.testing.assert_close(a2[:, 0], torch.tensor([0.81 * 10, 0.9 * 10, 10.0], dtype=torch.float64))
+    # the paper's advantage: sum over both streams of discounted rewards minus V (here V = 0)
+    torch.testing.assert_close((a1 + a2)[0, 0], torch.tensor(2.75 + 8.1, dtype=torch.float64))
+
+
+def test_gae_bootstraps_an_unfinished_rollout_and_uses_lambda():
+    r = torch.tensor([[1.0], [1.0]], dtype=torch.float64)
+    v = torch.tensor([[0.5], [0.25]], dtype=torch.float64)
+    dones = torch.zeros(2, 1, dtype=torch.float64)
+    last = torch.tensor([2.0], dtype=torch.float64)
+    g, lam = 0.9, 0.8
+    adv = gae(r, v, last, dones, g, lam)
+    d1 = 1 + g * 2.0 - 0.25
+    d0 = 1 + g * 0.25 - 0.5
+    torch.testing.assert_close(adv[:, 0], torch.tensor([d0 + g * lam * d1, d1], dtype=torch.float64))
+
+
+def test_gaussian_kl_against_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    mu0, mu1 = torch.randn(50, 6, generator=g), torch.randn(50, 6, generator=g)
+    s0, s1 = torch.rand(50, 6, generator=g) + 0.1, torch.rand(50, 6, generator=g) + 0.1
+    ref = torch.distributions.kl_divergence(torch.distributions.Normal(mu0, s0), torch.distributions.Normal(mu1, s1))
+    torch.testing.assert_close(gaussian_kl(mu0, s0, mu1, s1), ref.sum(-1).mean())
+
+
+def test_normalizer_matches_numpy():
+    rng = np.random.default_rng(0)
+    norm = RunningNormalizer(3, clip=5.0, eps=0.0)
+    norm.count = torch.tensor(0.0, dtype=torch.float64)
+    chunks = [rng.normal(loc=[1, -2, 100], scale=[0.1, 3, 20], size=(n, 3)) for n in (1, 7, 500, 33)]
+    for c in chunks:
+        norm.update(torch.from_numpy(c))
+    allx = np.concatenate(chunks)
+    np.testing.assert_allclose(norm.mean.numpy(), allx.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(norm.var.numpy(), allx.var(0), rtol=1e-10)
+    z = norm.normalize(torch.tensor([[1.0, -2.0, 1e6]], dtype=torch.float64)).numpy()
+    assert z[0, 2] == pytest.approx(5.0)  # clipped
