@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,18 @@ def verification_states(sc, controller, n_random: int = 4096, seed: int = 3) -> 
     return np.concatenate(parts).astype(np.float32)
 
 
+def to_onnx(model: torch.nn.Module) -> onnx.ModelProto:
+    """Trace the deployed policy with the TorchScript exporter (no onnxscript needed), dynamic batch."""
+    buf = io.BytesIO()
+    dummy = torch.zeros(1, 13)
+    with warnings.catch_warnings():  # the TorchScript exporter is deprecated in favour of dynamo, on purpose
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(model, (dummy,), buf, input_names=["state"], output_names=["action"],
+                          dynamic_axes={"state": {0: "batch"}, "action": {0: "batch"}}, opset_version=OPSET,
+                          dynamo=False, do_constant_folding=True)
+    return onnx.load_from_string(buf.getvalue())
+
+
 def export_policy(policy: str | Path, out: str | Path, n_verify: int = 4096) -> dict:
     import onnxruntime as ort
 
@@ -55,12 +68,7 @@ def export_policy(policy: str | Path, out: str | Path, n_verify: int = 4096) -> 
     controller = TorchPolicyController(policy)
     envelope = compute_envelope(controller, sc)
 
-    buf = io.BytesIO()
-    dummy = torch.zeros(1, 13)
-    torch.onnx.export(model, (dummy,), buf, input_names=["state"], output_names=["action"],
-                      dynamic_axes={"state": {0: "batch"}, "action": {0: "batch"}}, opset_version=OPSET,
-                      dynamo=False, do_constant_folding=True)
-    m = onnx.load_from_string(buf.getvalue())
+    m = to_onnx(model)
     m.producer_name = "rpod"
     m.producer_version = rpod.__version__
     m.doc_string = (f"rpod docking policy for scenario '{sc.name}': raw SI state -> saturated force/torque in I")
