@@ -159,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(exc) if not isinstance(exc, FileNotFoundError) else f"{exc.filename}: no such file"
         print(f"rpod {args.command}: error: {msg}", file=sys.stderr)
         return status
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print(f"rpod {args.command}: interrupted", file=sys.stderr)
         return 130
