@@ -97,6 +97,16 @@ def cmd_train(args: argparse.Namespace) -> dict:
     return s
 
 
+def cmd_ship(args: argparse.Namespace) -> dict:
+    from rpod.train.model_card import ship_summary, write_model_card
+
+    cmd = f"rpod train --config {args.config_used} --out {args.run} --seed {{seed}}"
+    info = write_model_card(args.run, args.out, command=cmd, progress=not args.quiet and sys.stderr.isatty())
+    info["command"] = info["command"].format(seed=info["seed"])
+    print(ship_summary(info))
+    return info
+
+
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="PATH", help="write the machine-readable result here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -118,6 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _add_common(p)
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("ship", help="copy a run's best policy to models/ with curves and a model card")
+    p.add_argument("run", help="training run folder (holds policy.pt, history.json)")
+    p.add_argument("--out", default=str(REPO_ROOT / "models" / "apollo"))
+    p.add_argument("--config-used", default="configs/apollo.toml", help="config named in the card's command")
+    _add_common(p)
+    p.set_defaults(func=cmd_ship)
 
     p = sub.add_parser("mc", help="closed-loop Monte Carlo of a controller")
     p.add_argument("--controller", choices=("baseline", "torch", "onnx", "c"), default="baseline")
