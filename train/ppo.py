@@ -15,7 +15,7 @@ The paper's choices, and where rpod departs from them (each a [train] key):
 * Collisions are penalised and never end an episode; episodes end on docking or at 150 s. Time-limit
   truncation bootstraps the value of the last state (the time is not observed, so it is not a terminal).
 * After every update a deterministic test on the 128 edge cases keeps the best policy (most docks, ties to
-  the higher mean score).
+  the higher mean score; rpod ranks fewer collisions before the score).
 * Not in the paper: many parallel envs and short rollouts (num_envs x rollout_steps samples per update),
   minibatch epochs, advantage normalisation, gradient-norm clipping, value targets scaled by a running std
   of returns per stream.
@@ -101,6 +101,12 @@ class Rollout:
     raw_obs: torch.Tensor  # (T, N, 13) for the normaliser update
 
 
+def selection_key(test: dict) -> tuple:
+    """Best-policy order: most docks, then (ours) fewest collisions, then the higher score (paper: docks,
+    then score; a policy may dock after clipping the LM, which the paper's order would not rank lower)."""
+    return (test["docks"], -test.get("collided", 0), test["score"])
+
+
 class VecEnv(Protocol):
     """What the trainer needs of an environment batch (TorchVecEnv, or a toy task in the tests)."""
 
@@ -145,7 +151,7 @@ class PPOTrainer:
         self.env_steps = 0
         self.updates = 0
         self.wall_time = 0.0
-        self.best = {"docks": -1, "score": -math.inf, "update": -1, "env_steps": 0}
+        self.best = {"docks": -1, "collided": 0, "score": -math.inf, "update": -1, "env_steps": 0}
         self.history: list[dict] = []
 
     # ---------------------------------------------------------------- rollout
@@ -347,9 +353,9 @@ class PPOTrainer:
             st = self.update(ro)
             due = self.evaluate is not None and self.updates % cfg.edge_test_every == 0
             edge = self.evaluate(self.actor, self.obs_norm) if due else None
-            if edge is not None and (edge["docks"], edge["score"]) > (self.best["docks"], self.best["score"]):
-                self.best = {"docks": edge["docks"], "score": edge["score"], "update": self.updates,
-                             "env_steps": self.env_steps}
+            if edge is not None and selection_key(edge) > selection_key(self.best):
+                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0), "score": edge["score"],
+                             "update": self.updates, "env_steps": self.env_steps}
                 atomic_save(self.policy_payload(edge), self.run_dir / "policy.pt")
             dt_update = time.perf_counter() - t0
             self.wall_time += dt_update
