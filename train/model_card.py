@@ -112,7 +112,7 @@ def render_card(info: dict) -> str:
         "## Training",
         "",
         f"- Command: `{info['command']}` (config `configs/apollo.toml`, `[train]` table; seed {info['seed']}).",
-        f"- Selected policy (paper's rule: most of the 128 edge cases docked, ties to the higher score): update "
+        f"- Selected policy (most of the 128 edge cases docked, then fewest collisions, then the higher score): update "
         f"{info['selected_update']}, **{steps_sel:,} env steps**, {info['selected_wall_time_s']:.0f} s of training "
         f"wall time; edge test at selection: {info['edge_test_at_selection']}.",
         f"- Whole run: {info['run_env_steps']:,} env steps, {info['run_episodes']:,} episodes, "
