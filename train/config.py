@@ -16,7 +16,7 @@ class TrainConfig:
     total_steps: int = 10_000_000   # env steps (paper: 600k episodes ~ 80 M steps)
     num_envs: int = 512             # parallel envs in one torch batch (paper: batches of 128 episodes)
     rollout_steps: int = 64         # steps per env between updates (paper: whole episodes)
-    epochs: int = 4                 # passes over each rollout
+    epochs: int = 8                 # passes over each rollout
     minibatches: int = 8
     gae_lambda: float = 0.95        # paper: Monte-Carlo returns (lambda = 1)
     clip_eps: float = 0.2           # initial PPO clip, adapted with the learning rate (paper)
@@ -31,7 +31,7 @@ class TrainConfig:
     max_grad_norm: float = 0.5
     ent_coef: float = 0.0
     vf_coef: float = 0.5
-    init_log_std: float = -0.5
+    init_log_std: float = -1.2
     obs_clip: float = 10.0
     policy_hidden: tuple[int, ...] = (130, 88, 60)
     value_hidden: tuple[int, ...] = (130, 25, 5)
