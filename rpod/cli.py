@@ -100,9 +100,8 @@ def cmd_train(args: argparse.Namespace) -> dict:
 def cmd_ship(args: argparse.Namespace) -> dict:
     from rpod.train.model_card import ship_summary, write_model_card
 
-    cmd = f"rpod train --config {args.config_used} --out {args.run} --seed {{seed}}"
-    info = write_model_card(args.run, args.out, command=cmd, progress=not args.quiet and sys.stderr.isatty())
-    info["command"] = info["command"].format(seed=info["seed"])
+    info = write_model_card(args.run, args.out, config=args.config_used,
+                            progress=not args.quiet and sys.stderr.isatty())
     print(ship_summary(info))
     return info
 

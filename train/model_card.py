@@ -54,7 +54,8 @@ def _curve_row(history: list[dict], best_update: int) -> dict:
     return {}
 
 
-def write_model_card(run_dir: str | Path, out_dir: str | Path, command: str, progress: bool = False) -> dict:
+def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "configs/apollo.toml",
+                     progress: bool = False) -> dict:
     run = Path(run_dir)
     out = Path(out_dir)
     src = run / "policy.pt"
@@ -74,7 +75,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, command: str, pro
         "sha256": load_policy(out / "policy.pt").sha256,
         "scenario": bundle.scenario_name,
         "scenario_hash": bundle.scenario_hash,
-        "command": command,
+        "command": f"rpod train --config {config} --out {run_dir} --seed {meta.get('seed')}",
         "seed": meta.get("seed"),
         "selected_update": meta.get("updates"),
         "selected_env_steps": meta.get("env_steps"),
@@ -111,7 +112,7 @@ def render_card(info: dict) -> str:
         "",
         "## Training",
         "",
-        f"- Command: `{info['command']}` (config `configs/apollo.toml`, `[train]` table; seed {info['seed']}).",
+        f"- Command: `{info['command']}` (the `[train]` table of the config; seed {info['seed']}).",
         f"- Selected policy (most of the 128 edge cases docked, then fewest collisions, then the higher score): update "
         f"{info['selected_update']}, **{steps_sel:,} env steps**, {info['selected_wall_time_s']:.0f} s of training "
         f"wall time; edge test at selection: {info['edge_test_at_selection']}.",
