@@ -14,7 +14,6 @@ from rpod.train.checkpoint import load_policy
 from rpod.train.policy import TorchPolicyController
 
 POLICY = REPO_ROOT / "models" / "apollo" / "policy.pt"
-pytestmark = pytest.mark.skipif(not POLICY.exists(), reason="no shipped policy yet (models/apollo/policy.pt)")
 
 
 @pytest.fixture(scope="module")

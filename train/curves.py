@@ -33,7 +33,7 @@ def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
     ax2 = ax.twinx()
     edge = [(h["episodes"], h["edge_docks"]) for h in history if "edge_docks" in h]
     if edge:
-        ax2.plot([e[0] for e in edge], [e[1] for e in edge], color="tab:purple", ls=":", lw=1, label="edge-case docks")
+        ax2.plot([e[0] for e in edge], [e[1] for e in edge], color="0.35", ls=":", lw=1.2, label="edge-case docks (right axis)")
         ax2.set_ylabel("edge-case docks (of 128)")
         ax2.set_ylim(0, 130)
     h1, l1 = ax.get_legend_handles_labels()
