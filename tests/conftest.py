@@ -29,3 +29,16 @@ def small_policy(tmp_path_factory):
     tr.train(total_steps=32 * 16 * 3, progress=False, tensorboard=False)
     atomic_save(tr.policy_payload(), out / "policy.pt")
     return out / "policy.pt"
+
+
+@pytest.fixture(scope="session")
+def small_c_dir(small_policy, tmp_path_factory):
+    """small_policy exported to ONNX and generated to C (float): (onnx path, C directory)."""
+    from rpod.export.codegen import generate
+    from rpod.export.onnx_export import export_policy
+
+    root = tmp_path_factory.mktemp("small_c")
+    onnx_path = root / "policy.onnx"
+    export_policy(small_policy, onnx_path, n_verify=512)
+    generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
+    return onnx_path, root / "c"
