@@ -24,6 +24,7 @@ pipeline: $(STAMP)
 	$(BIN)/rpod pipeline --out build/
 
 bench: $(STAMP)
+	mkdir -p build
 	$(BIN)/python -m pytest benchmarks -q --benchmark-only --benchmark-json=build/bench.json -p no:cacheprovider
 
 train: $(STAMP)

@@ -161,7 +161,9 @@ _EXTRA_COMMANDS: list[Callable] = []
 def _register_stage_commands() -> None:
     from rpod import commands
 
-    _EXTRA_COMMANDS.extend(commands.REGISTER)
+    for register in commands.REGISTER:  # idempotent: main() may run more than once in a process
+        if register not in _EXTRA_COMMANDS:
+            _EXTRA_COMMANDS.append(register)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,4 +191,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # `python -m rpod.cli`: run the imported module's main so that its error classes are the ones the
+    # stage modules raise (this file executing as __main__ is a second copy of the module)
+    from rpod.cli import main as _main
+
+    sys.exit(_main())

@@ -58,34 +58,177 @@ def _reg_codegen(sub: argparse._SubParsersAction, common: Callable) -> None:
 REGISTER: list[Callable] = [_reg_export, _reg_codegen]
 
 
-def cmd_pipeline(args: argparse.Namespace) -> dict:
-    """The main job. Until the later stages land it runs the baseline Monte Carlo on the nominal and
-    testing ranges and writes their tables."""
+def _sil_errors():
+    """Exception types of the SIL stage that mean "unusable input" (reported as one line, exit 1)."""
+    from rpod.export.onnx_export import ExportError
+    from rpod.sil.cbuild import CBuildError
+    from rpod.train.checkpoint import CheckpointError
+
+    return (CBuildError, ExportError, CheckpointError)
+
+
+def _print_sil(result: dict, command: str) -> None:
+    import sys
+
+    from rpod.sil.run import summary_lines
+
+    print("\n".join(summary_lines(result)))
+    if not result["pass"]:
+        print(f"rpod {command}: failed checks: {'; '.join(result['failed'])}", file=sys.stderr)
+
+
+def cmd_sil(args: argparse.Namespace) -> dict:
+    from rpod.sil.run import run_sil
+
+    try:
+        res = run_sil(args.policy, args.c_dir, onnx=args.onnx, runs=args.runs, samples=args.samples, seed=args.seed,
+                      out_dir=args.out, latency_calls=args.latency_calls,
+                      log=None if args.quiet else (lambda s: print(s, flush=True)))
+    except _sil_errors() as exc:
+        raise CommandError(str(exc)) from None
+    _print_sil(res, "sil")
+    if args.out:
+        print(f"report: {args.out}/report.md")
+    return res
+
+
+def _reg_sil(sub: argparse._SubParsersAction, common: Callable) -> None:
+    p = sub.add_parser("sil", help="software in the loop: generated C vs Torch vs ONNX Runtime, closed loop, latency")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (the Torch reference)")
+    p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output)")
+    p.add_argument("--onnx", help="ONNX model to compare with (default: exported from --policy to a temp file)")
+    p.add_argument("--runs", type=int, default=200, help="closed-loop runs from the testing range (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
+    p.add_argument("--out", help="write report.md, sil.json and the figures here")
+    common(p)
+    p.set_defaults(func=cmd_sil)
+
+
+REGISTER.append(_reg_sil)
+
+
+def _strict_compile(c_dir) -> dict:
+    """`make` the generated library with its own strict flags (-Werror ...) in a scratch copy of c_dir."""
+    import shutil
+    import subprocess
+    import tempfile
     from pathlib import Path
 
-    from rpod.cli import cmd_mc, write_json
+    from rpod.sil.cbuild import CBuildError, find_compiler
 
+    cc = find_compiler()
+    make = shutil.which("make")
+    if make is None:
+        return {"skipped": "make not found"}
+    with tempfile.TemporaryDirectory(prefix="rpod-make-") as tmp:
+        work = Path(tmp) / "c"
+        shutil.copytree(c_dir, work)
+        r = subprocess.run([make, "-C", str(work), f"CC={' '.join(cc)}"], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise CBuildError(f"`make` of {c_dir} with its strict flags failed:\n{(r.stderr or r.stdout).strip()}")
+        warnings = [ln for ln in (r.stderr or "").splitlines() if "warning" in ln]
+    return {"make": "ok", "compiler": cc, "warnings": warnings}
+
+
+def cmd_pipeline(args: argparse.Namespace) -> dict:
+    """The main job on the shipped policy: export -> codegen -> compile -> SIL -> benchmark -> report."""
+    import time
+    from pathlib import Path
+
+    from rpod.cli import write_json
+    from rpod.export.codegen import CodegenError, generate
+    from rpod.export.onnx_export import export_policy
+    from rpod.sil.cbuild import build
+    from rpod.sil.run import run_sil
+
+    policy = Path(args.policy)
+    if not policy.is_file():
+        hint = ("the shipped policy is not there yet: train one (`make train`) and ship it as "
+                "models/apollo/policy.pt, or pass --policy FILE") if policy == DEFAULT_POLICY else "no such file"
+        raise CommandError(f"{policy}: {hint}")
     out = Path(args.out) / "apollo"
     out.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for rng, runs in (("nominal", 1), ("test", 100)):
-        ns = argparse.Namespace(config=args.config, controller="baseline", policy=None, onnx=None, c_dir=None,
-                                range=rng, runs=runs, seed=args.seed, max_time=250.0, save=None, quiet=args.quiet)
-        results[f"baseline_{rng}"] = cmd_mc(ns)
-        print()
-    write_json(out / "baseline_mc.json", results)
-    return results
+    onnx_path, c_dir = out / "policy.onnx", out / "c"
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    stages: dict[str, dict] = {}
+    t_all = time.perf_counter()
+    try:
+        t = time.perf_counter()
+        say(f"[1/5] export   {policy} -> {onnx_path}")
+        exp = export_policy(policy, onnx_path)
+        stages["export"] = {"onnx": str(onnx_path), "verified_states": exp["verified_states"],
+                            "ops": exp["ops"], "seconds": time.perf_counter() - t}
+        t = time.perf_counter()
+        say(f"[2/5] codegen  {onnx_path} -> {c_dir}")
+        man = generate(onnx_path, c_dir, prefix="rpod_policy", precision="float")
+        stages["codegen"] = {"c_dir": str(c_dir), "layers": man.get("layers"), "seconds": time.perf_counter() - t}
+        t = time.perf_counter()
+        say("[3/5] compile  strict `make` of the library, cffi extension for the SIL")
+        strict = _strict_compile(c_dir)
+        built = build(c_dir)
+        stages["compile"] = {**strict, "cffi_module": str(built.path), "cached": built.cached,
+                             "flags": list(built.flags), "seconds": time.perf_counter() - t}
+        t = time.perf_counter()
+        say(f"[4/5] SIL      open loop ({args.samples} states), closed loop ({args.runs} runs, testing range); "
+            f"[5/5] latency benchmark ({args.latency_calls} calls per path)")
+        sil = run_sil(policy, c_dir, onnx=onnx_path, runs=args.runs, samples=args.samples, seed=args.seed,
+                      out_dir=out, latency_calls=args.latency_calls, log=lambda s: say(f"         {s}"))
+        stages["sil"] = {"json": str(out / "sil.json"), "report": str(out / "report.md"),
+                         "seconds": time.perf_counter() - t}
+    except (CodegenError,) + _sil_errors() as exc:
+        raise CommandError(str(exc)) from None
+    say("")
+    _print_sil(sil, "pipeline")
+    result = {
+        "policy": str(policy), "out": str(out), "pass": sil["pass"], "failed": sil["failed"],
+        "stages": stages, "seconds": time.perf_counter() - t_all,
+        "open_loop": sil["open_loop"], "closed_loop": sil["closed_loop"], "latency_ns": sil["latency_ns"],
+        "budget_ns": sil["budget_ns"], "machine": sil["machine"],
+        "files": {"onnx": str(onnx_path), "c_dir": str(c_dir), "sil_json": str(out / "sil.json"),
+                  "report": str(out / "report.md"),
+                  "figures": [str(out / f) for k, f in sil.get("files", {}).items() if f.endswith(".png")]},
+    }
+    write_json(out / "pipeline.json", result)
+    say(f"wrote {out}/: policy.onnx, c/, sil.json, report.md, {', '.join(Path(f).name for f in result['files']['figures'])}, "
+        f"pipeline.json ({result['seconds']:.0f} s)")
+    return result
 
 
 def _reg_pipeline(sub: argparse._SubParsersAction, common: Callable) -> None:
-    from rpod.config import DEFAULT_CONFIG
-
-    p = sub.add_parser("pipeline", help="the main job on the shipped policy")
-    p.add_argument("--out", default="build/", help="output root (default: %(default)s)")
-    p.add_argument("--config", default=str(DEFAULT_CONFIG))
+    p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
+    p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
+    p.add_argument("--runs", type=int, default=200, help="closed-loop runs (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
+    p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2026)
     common(p)
     p.set_defaults(func=cmd_pipeline)
 
 
 REGISTER.append(_reg_pipeline)
+
+
+def cmd_report(args: argparse.Namespace) -> dict:
+    from rpod.sil.paper_report import build_report
+
+    res = build_report(args.policy, args.out, runs=args.runs, seed=args.seed)
+    mc = res["monte_carlo"]["policy"]
+    print(f"wrote {res['report']} (+ figures): policy docked {mc['docked']}/{mc['runs']} of the testing range, "
+          f"mean time {mc['time_s']['mean']:.1f} s")
+    return res
+
+
+def _reg_report(sub: argparse._SubParsersAction, common: Callable) -> None:
+    p = sub.add_parser("report", help="the paper's results section regenerated: tables beside the paper's, figures")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY))
+    p.add_argument("--out", default="build/report", help="output folder (default: %(default)s)")
+    p.add_argument("--runs", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=2026)
+    common(p)
+    p.set_defaults(func=cmd_report)
+
+
+REGISTER.append(_reg_report)

@@ -1,0 +1,110 @@
+"""Fixtures of the latency benchmarks (`make bench`): a policy, its ONNX model and generated C, and
+pre-generated varied inputs. Uses the shipped policy (models/apollo/policy.pt) when present, else trains a
+tiny one of the shipped architecture (a few seconds; latency does not depend on how well it flies).
+
+At the end, a table of medians with the machine, the issue's targets and the ratios is printed and saved
+to build/bench_summary.json (pytest-benchmark's own JSON goes to build/bench.json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rpod.config import REPO_ROOT, load_scenario
+
+SHIPPED = REPO_ROOT / "models" / "apollo" / "policy.pt"
+RESULTS: dict[str, dict] = {}
+TARGETS_NS = {"c_native": 2000.0, "c_cffi": 3000.0}  # issue 5: C native <= 2 us, C through cffi <= 3 us
+
+
+@pytest.fixture(scope="session")
+def sc():
+    return load_scenario()
+
+
+@pytest.fixture(scope="session")
+def bench_policy(tmp_path_factory, sc) -> Path:
+    if SHIPPED.exists():
+        return SHIPPED
+    from rpod.train.checkpoint import atomic_save
+    from rpod.train.config import train_config_from_table
+    from rpod.train.ppo import docking_trainer
+
+    cfg = train_config_from_table(sc.train, num_envs=32, rollout_steps=16, minibatches=2, epochs=2)
+    out = tmp_path_factory.mktemp("bench_policy")
+    tr = docking_trainer(sc, cfg, out, seed=0)
+    tr.evaluate = None
+    tr.train(total_steps=32 * 16 * 3, progress=False, tensorboard=False)
+    atomic_save(tr.policy_payload(), out / "policy.pt")
+    return out / "policy.pt"
+
+
+@pytest.fixture(scope="session")
+def artifacts(bench_policy, tmp_path_factory):
+    """(torch, onnx, c) controllers of one policy; the C in the flight precision (float), -O2."""
+    from rpod.export.codegen import generate
+    from rpod.export.onnx_export import export_policy
+    from rpod.sil.controllers import CController, OnnxController, TorchController
+
+    d = tmp_path_factory.mktemp("bench_artifacts")
+    export_policy(bench_policy, d / "policy.onnx", n_verify=1024)
+    generate(d / "policy.onnx", d / "c")
+    return TorchController(bench_policy), OnnxController(d / "policy.onnx"), CController(d / "c")
+
+
+@pytest.fixture(scope="session")
+def states(sc) -> np.ndarray:
+    """4096 varied states: testing and training ranges, and a quarter with the quaternion negated."""
+    from rpod.initial import initial_states
+
+    x = np.concatenate([initial_states(sc, "test", 2048, 1), initial_states(sc, "train", 2048, 2)])
+    x[::4, 6:10] *= -1
+    return np.random.default_rng(0).permutation(x)
+
+
+@pytest.fixture(scope="session")
+def machine():
+    from rpod.sil.latency import machine_info
+
+    return machine_info()
+
+
+def record(name: str, benchmark, machine: dict, **extra) -> None:
+    """Remember a benchmark's stats (ns) for the summary and tag it with the machine."""
+    s = benchmark.stats.stats
+    RESULTS[name] = {"median": s.median * 1e9, "min": s.min * 1e9, "mean": s.mean * 1e9, "max": s.max * 1e9,
+                     "rounds": s.rounds, **extra}
+    benchmark.extra_info["machine"] = machine
+    benchmark.extra_info.update(extra)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if not RESULTS:
+        return
+    from rpod.sil.latency import machine_info
+
+    m = machine_info()
+    tr = terminalreporter
+    tr.section("rpod latency summary (median per call)")
+    tr.write_line(f"machine: {m['cpu']}, {m['cores']} cores, {m['platform']}, {m['compiler']}, "
+                  f"load {m['load_avg_1min']}")
+    nat = RESULTS.get("c_native", {}).get("median")
+    for name, r in RESULTS.items():
+        ratio = f"{r['median'] / nat:7.1f}x C native" if nat and "per_state" not in r else ""
+        target = TARGETS_NS.get(name)
+        tgt = f"  target <= {target / 1e3:.0f} us: {'met' if r['median'] <= target else 'NOT met'}" if target else ""
+        per = f"  ({r['per_state']:.0f} ns per state)" if "per_state" in r else ""
+        tr.write_line(f"  {name:<22} {r['median'] / 1e3:10.2f} us  {ratio}{per}{tgt}")
+    tr.write_line("  paper's controller: ~1 ms per call; budget 1 ms")
+    out = REPO_ROOT / "build" / "bench_summary.json"
+    try:
+        from rpod.fileio import write_text_atomic
+
+        write_text_atomic(out, json.dumps({"machine": m, "results_ns": RESULTS, "targets_ns": TARGETS_NS},
+                                          indent=2, sort_keys=True) + "\n")
+        tr.write_line(f"  saved {out}")
+    except OSError as exc:  # pragma: no cover
+        tr.write_line(f"  could not save {out}: {exc}")

@@ -1,0 +1,325 @@
+"""Build a generated C controller directory into a Python extension module (cffi, API mode).
+
+The flight sources (`<prefix>.c` and any other non-program `.c` file the generator wrote) are compiled
+unchanged with the flight flags (`-O2 -std=c99 -ffp-contract=off`, never `-ffast-math`) and linked with a
+small harness-side wrapper that cffi generates: it exposes `<prefix>_step` itself and
+`step_batch(in, out, status, n)`, a C loop over n states so that Monte Carlo and open-loop checks do not pay
+a Python call per state. The wrapper is not flight code and ships nowhere.
+
+We drive the compiler ourselves (cffi writes the C of the module, we compile and link it) so that the
+flags are exactly the flight flags and a compile failure reports the compiler's own message.
+
+Modules are cached under `build/cffi/<key>/` (repo root, gitignored), keyed by the sha256 of every `.c`
+and `.h` file of the directory, the wrapper, the flags, the compiler and its version, the cffi version and
+the Python ABI; a changed source gives a new key and a rebuild. A build happens in a temporary directory
+that is renamed into place when complete, so a cache entry is never half-built and two processes building
+the same key at once both end up loading one complete module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib.machinery
+import importlib.util
+import io
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import cffi
+
+from rpod.config import REPO_ROOT
+
+FLIGHT_FLAGS: tuple[str, ...] = ("-O2", "-std=c99", "-ffp-contract=off")
+DEFAULT_BUILD_ROOT = REPO_ROOT / "build" / "cffi"
+_FORBIDDEN_FLAGS = ("-ffast-math", "-Ofast", "-funsafe-math-optimizations")
+_CTYPES = {"float": "float", "double": "double"}
+_MAIN_RE = re.compile(r"^\s*int\s+main\s*\(", re.MULTILINE)
+
+
+class CBuildError(ValueError):
+    """The generated directory is unusable, no C compiler was found, or the code does not compile.
+
+    A ValueError: bad input to the harness, reported by the CLI as one line and a non-zero exit."""
+
+
+@dataclass(frozen=True)
+class CInfo:
+    """What the harness needs to know about a generated controller directory."""
+
+    c_dir: Path
+    prefix: str
+    precision: str          # "float" | "double"
+    n_in: int
+    n_out: int
+    header: Path
+    sources: tuple[Path, ...]
+    status_names: dict[int, str] = field(default_factory=dict)
+    manifest: dict = field(default_factory=dict)
+
+    @property
+    def ctype(self) -> str:
+        return _CTYPES[self.precision]
+
+    @property
+    def np_dtype(self) -> str:
+        return "float32" if self.precision == "float" else "float64"
+
+    @property
+    def output_limits(self) -> list[float] | None:
+        lim = self.manifest.get("output_limits")
+        return [float(v) for v in lim] if lim else None
+
+    @property
+    def envelope(self) -> dict | None:
+        return self.manifest.get("envelope")
+
+
+@dataclass
+class BuiltModule:
+    info: CInfo
+    ffi: Any
+    lib: Any
+    path: Path          # the extension module file
+    key: str
+    cached: bool        # True when the module came from the cache (no compiler run)
+    flags: tuple[str, ...]
+    compiler: list[str]
+
+    def step_fn(self) -> Any:
+        return getattr(self.lib, f"{self.info.prefix}_step")
+
+
+# ------------------------------------------------------------------------------------------ inspect
+def inspect_dir(c_dir: str | os.PathLike) -> CInfo:
+    """Read prefix, precision and dimensions of a directory written by `rpod codegen`."""
+    d = Path(c_dir)
+    if not d.is_dir():
+        raise CBuildError(f"{d}: not a directory (expected the output of `rpod codegen`)")
+    manifest: dict = {}
+    mpath = d / "manifest.json"
+    if mpath.is_file():
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CBuildError(f"{mpath}: unreadable manifest ({exc})") from None
+    opts = manifest.get("options", {})
+    prefix = opts.get("prefix") or manifest.get("prefix")
+    if not prefix:
+        heads = [h for h in sorted(d.glob("*.h")) if re.search(r"\b\w+_step\s*\(", h.read_text(errors="replace"))]
+        if len(heads) != 1:
+            raise CBuildError(f"{d}: no manifest.json with options.prefix, and no single header declaring "
+                              f"<prefix>_step (found {[h.name for h in heads]})")
+        prefix = heads[0].stem
+    header = d / f"{prefix}.h"
+    if not header.is_file():
+        raise CBuildError(f"{d}: header {header.name} missing")
+    htext = header.read_text(errors="replace")
+    precision = opts.get("precision") or manifest.get("precision")
+    if not precision:
+        m = re.search(rf"\b{prefix}_step\s*\(\s*const\s+(float|double)\b", htext)
+        precision = m.group(1) if m else "float"
+    if precision not in _CTYPES:
+        raise CBuildError(f"{d}: unknown precision {precision!r}")
+    P = prefix.upper()
+    api = manifest.get("c_api", {})
+    dims = {}
+    for key, macro in (("n_in", f"{P}_N_IN"), ("n_out", f"{P}_N_OUT")):
+        m = re.search(rf"#\s*define\s+{macro}\s+\(?\s*(\d+)", htext)
+        from_header = int(m.group(1)) if m else None
+        from_manifest = api.get(key, manifest.get(key))
+        if from_header is None and from_manifest is None:
+            raise CBuildError(f"{header}: no {macro} macro and no c_api.{key} in manifest.json")
+        if from_header is not None and from_manifest is not None and int(from_manifest) != from_header:
+            raise CBuildError(f"{d}: {macro} is {from_header} in the header but {from_manifest} in manifest.json")
+        dims[key] = int(from_header if from_header is not None else from_manifest)
+    sources = []
+    for c in sorted(d.glob("*.c")):
+        if _MAIN_RE.search(c.read_text(errors="replace")):
+            continue  # a program (the native bench), not part of the controller
+        sources.append(c)
+    if not any(s.name == f"{prefix}.c" for s in sources):
+        raise CBuildError(f"{d}: source {prefix}.c missing")
+    status_names = {int(v): k for k, v in api.get("status", {}).items()}
+    return CInfo(d.resolve(), prefix, precision, dims["n_in"], dims["n_out"], header, tuple(sources),
+                 status_names, manifest)
+
+
+# ------------------------------------------------------------------------------------------ compiler
+def find_compiler() -> list[str]:
+    """The C compiler command: $CC, else Python's configured CC, else cc/gcc/clang on PATH."""
+    env = os.environ.get("CC")
+    if env is not None:
+        cmd = shlex.split(env)
+        if not cmd or shutil.which(cmd[0]) is None:
+            raise CBuildError(f"no C compiler found: $CC is {env!r}, which is not an executable "
+                              f"(install gcc or clang, or set CC to one)")
+        return cmd
+    tried = []
+    cfg = sysconfig.get_config_var("CC")
+    candidates = ([shlex.split(cfg)] if cfg else []) + [["cc"], ["gcc"], ["clang"]]
+    for cmd in candidates:
+        tried.append(cmd[0])
+        if shutil.which(cmd[0]):
+            return cmd
+    raise CBuildError(f"no C compiler found: looked for {', '.join(dict.fromkeys(tried))} on PATH "
+                      f"(install gcc or clang, or set CC)")
+
+
+def _compiler_id(cc: list[str]) -> str:
+    try:
+        r = subprocess.run(cc + ["--version"], capture_output=True, text=True, timeout=30)
+        return (r.stdout or r.stderr).splitlines()[0] if (r.stdout or r.stderr) else cc[0]
+    except (OSError, subprocess.SubprocessError):
+        return cc[0]
+
+
+def _check_flags(flags: tuple[str, ...]) -> None:
+    bad = [f for f in flags if f in _FORBIDDEN_FLAGS]
+    if bad:
+        raise CBuildError(f"refusing flags {bad}: flight code is built without fast-math (IEEE semantics are "
+                          f"relied on for NaN checks and saturation)")
+
+
+# ------------------------------------------------------------------------------------------ cffi
+def _cdef(info: CInfo) -> str:
+    T = info.ctype
+    P = info.prefix.upper()
+    return (f"#define {P}_N_IN ...\n#define {P}_N_OUT ...\n"
+            f"int32_t {info.prefix}_step(const {T} in[{info.n_in}], {T} out[{info.n_out}]);\n"
+            f"void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n);\n")
+
+
+def _wrapper_source(info: CInfo) -> str:
+    T = info.ctype
+    P = info.prefix.upper()
+    return f"""
+/* rpod SIL harness wrapper (not flight code): batch loop over the flight entry point. */
+#include <stddef.h>
+#include <stdint.h>
+#include "{info.prefix}.h"
+
+static void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n)
+{{
+    size_t i;
+    for (i = 0u; i < n; ++i) {{
+        status[i] = {info.prefix}_step(in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT);
+    }}
+}}
+"""
+
+
+def _run(cmd: list[str], what: str) -> None:
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True)
+    except OSError as exc:
+        raise CBuildError(f"could not run the C compiler {cmd[0]!r}: {exc}") from None
+    if r.returncode != 0:
+        msg = (r.stderr.strip() or r.stdout.strip() or f"exit status {r.returncode}")
+        raise CBuildError(f"{what} failed ({shlex.join(cmd)}):\n{msg}")
+
+
+def _key(info: CInfo, flags: tuple[str, ...], cc: list[str], cc_id: str) -> str:
+    h = hashlib.sha256()
+    parts = {
+        "cffi": cffi.__version__, "abi": sysconfig.get_config_var("EXT_SUFFIX") or "", "py": sys.version,
+        "flags": list(flags), "cc": cc, "cc_id": cc_id, "cdef": _cdef(info), "wrapper": _wrapper_source(info),
+        "builder": 1,
+    }
+    h.update(json.dumps(parts, sort_keys=True).encode())
+    for f in sorted(list(info.c_dir.glob("*.c")) + list(info.c_dir.glob("*.h"))):
+        h.update(f.name.encode() + b"\0")
+        h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def _module_name(info: CInfo, key: str) -> str:
+    return f"_rpod_sil_{re.sub(r'[^0-9A-Za-z_]', '_', info.prefix)}_{key[:16]}"
+
+
+def _load(modname: str, path: Path) -> ModuleType:
+    if modname in sys.modules:
+        return sys.modules[modname]
+    loader = importlib.machinery.ExtensionFileLoader(modname, str(path))
+    spec = importlib.util.spec_from_file_location(modname, str(path), loader=loader)
+    if spec is None:
+        raise CBuildError(f"cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    loader.exec_module(mod)
+    sys.modules[modname] = mod
+    return mod
+
+
+def build(c_dir: str | os.PathLike, flags: tuple[str, ...] | list[str] = FLIGHT_FLAGS,
+          build_root: str | os.PathLike | None = None) -> BuiltModule:
+    """Compile (or fetch from the cache) the extension module of a generated controller directory."""
+    flags = tuple(flags)
+    _check_flags(flags)
+    info = inspect_dir(c_dir)
+    cc = find_compiler()
+    cc_id = _compiler_id(cc)
+    key = _key(info, flags, cc, cc_id)
+    modname = _module_name(info, key)
+    root = Path(build_root) if build_root is not None else DEFAULT_BUILD_ROOT
+    final = root / key[:32]
+    so_name = modname + (sysconfig.get_config_var("EXT_SUFFIX") or ".so")
+    so_path = final / so_name
+    cached = so_path.is_file()
+    if not cached:
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".tmp-{key[:12]}-"))
+        try:
+            _compile(info, flags, cc, modname, tmp, so_name)
+            (tmp / "build.json").write_text(json.dumps({
+                "c_dir": str(info.c_dir), "prefix": info.prefix, "precision": info.precision,
+                "flags": list(flags), "compiler": cc, "compiler_version": cc_id, "cffi": cffi.__version__,
+                "sources": [s.name for s in info.sources], "key": key}, indent=2) + "\n")
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o777 & ~mask)  # mkdtemp makes 0700; the cache is shared like build/
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                if not so_path.is_file():  # not "someone else finished first": a real failure
+                    raise
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+    mod = _load(modname, so_path)
+    return BuiltModule(info, mod.ffi, mod.lib, so_path, key, cached, flags, cc)
+
+
+def _compile(info: CInfo, flags: tuple[str, ...], cc: list[str], modname: str, tmp: Path, so_name: str) -> None:
+    ffi = cffi.FFI()
+    ffi.cdef(_cdef(info))
+    ffi.set_source(modname, _wrapper_source(info))
+    wrapper_c = tmp / f"{modname}.c"
+    with contextlib.redirect_stdout(io.StringIO()):  # cffi announces "generating ..."
+        ffi.emit_c_code(str(wrapper_c))
+    pic = [] if sys.platform == "win32" else ["-fPIC"]
+    objs = []
+    for src in info.sources:  # the flight code, exactly as generated, with the flight flags
+        obj = tmp / (src.stem + ".o")
+        _run(cc + list(flags) + pic + ["-I", str(info.c_dir), "-c", str(src), "-o", str(obj)],
+             f"compiling {src}")
+        objs.append(obj)
+    py_inc = sysconfig.get_paths()["include"]
+    obj = tmp / f"{modname}.o"
+    _run(cc + list(flags) + pic + ["-I", str(info.c_dir), "-I", py_inc, "-c", str(wrapper_c), "-o", str(obj)],
+         f"compiling the cffi wrapper for {info.c_dir}")
+    objs.append(obj)
+    link = ["-shared"] + (["-undefined", "dynamic_lookup"] if sys.platform == "darwin" else [])
+    _run(cc + link + ["-o", str(tmp / so_name)] + [str(o) for o in objs] + ["-lm"], "linking the extension module")
+    for o in objs:
+        o.unlink(missing_ok=True)

@@ -1,0 +1,114 @@
+"""One controller interface for the three implementations of a policy.
+
+Each adapter maps states, (n, 13) float64 SI (or one state (13,)), to saturated commands [F (N), L (N*m)]
+in I, (n, 6) float64 (or (6,)):
+
+* `TorchPolicyController(policy.pt)` - the reference (rpod.train.policy), re-exported here;
+  `TorchController` is the same with the one-state convenience;
+* `OnnxController(policy.onnx)` - ONNX Runtime, CPU, batched;
+* `CController(c_dir)` - the generated C, built with cffi (rpod.sil.cbuild), batched in C through
+  `step_batch`; `last_status` holds the status code of every state of the last call.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rpod.sil.cbuild import FLIGHT_FLAGS, BuiltModule, build
+from rpod.train.policy import TorchPolicyController
+
+__all__ = ["TorchPolicyController", "TorchController", "OnnxController", "CController"]
+
+
+def _as_batch(x: np.ndarray, n_in: int) -> tuple[np.ndarray, bool]:
+    a = np.asarray(x, dtype=np.float64)
+    single = a.ndim == 1
+    a = a.reshape(-1, n_in)
+    return a, single
+
+
+class TorchController(TorchPolicyController):
+    """The Torch reference, accepting one state (13,) -> (6,) as well as a batch."""
+
+    @torch.no_grad()
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        a, single = _as_batch(x, 13)
+        out = super().__call__(a)
+        return out[0] if single else out
+
+
+class OnnxController:
+    """ONNX Runtime on the CPU (one intra-op thread: deterministic and fair to the latency numbers)."""
+
+    name = "onnx"
+
+    def __init__(self, onnx_path: str | os.PathLike, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        p = Path(onnx_path)
+        if not p.is_file():
+            raise FileNotFoundError(2, "no such file", str(p))
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # ORT raises its own exception types for unreadable models
+            raise ValueError(f"{p}: ONNX Runtime cannot load it ({type(exc).__name__}: {exc})") from None
+        inp = self.session.get_inputs()
+        if len(inp) != 1:
+            raise ValueError(f"{p}: expected one input, the model has {len(inp)}")
+        self.input_name = inp[0].name
+        self.output_name = self.session.get_outputs()[0].name
+        self.n_in = int(inp[0].shape[-1])
+        self.path = p
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        a, single = _as_batch(x, self.n_in)
+        out = self.session.run([self.output_name], {self.input_name: a.astype(np.float32)})[0]
+        out = out.astype(np.float64)
+        return out[0] if single else out
+
+
+class CController:
+    """The generated C controller through cffi. Status codes of the last call: `last_status` (int32)."""
+
+    name = "c"
+
+    def __init__(self, c_dir: str | os.PathLike, flags: tuple[str, ...] = FLIGHT_FLAGS,
+                 build_root: str | os.PathLike | None = None) -> None:
+        self.built: BuiltModule = build(c_dir, flags, build_root)
+        self.info = self.built.info
+        self.ffi, self.lib = self.built.ffi, self.built.lib
+        self.dtype = np.dtype(self.info.np_dtype)
+        self.n_in, self.n_out = self.info.n_in, self.info.n_out
+        self._ptr = f"{self.info.ctype} *"
+        self.last_status = np.zeros(0, dtype=np.int32)
+
+    def run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A batch (n, n_in) -> (actions (n, n_out) in the C precision, status (n,) int32)."""
+        a = np.ascontiguousarray(np.asarray(x).reshape(-1, self.n_in), dtype=self.dtype)
+        n = a.shape[0]
+        out = np.empty((n, self.n_out), dtype=self.dtype)
+        status = np.empty(n, dtype=np.int32)
+        if n:
+            ffi = self.ffi
+            self.lib.step_batch(ffi.cast(f"const {self._ptr}", ffi.from_buffer(a)),
+                                ffi.cast(self._ptr, ffi.from_buffer(out)),
+                                ffi.cast("int32_t *", ffi.from_buffer(status)), n)
+        return out, status
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        a, single = _as_batch(x, self.n_in)
+        out, status = self.run(a)
+        self.last_status = status
+        out = out.astype(np.float64)
+        return out[0] if single else out
+
+    def status_name(self, code: int) -> str:
+        return self.info.status_names.get(int(code), str(int(code)))

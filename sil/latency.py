@@ -1,0 +1,183 @@
+"""Per-call latency of one control step, with inputs that vary from call to call.
+
+* c_cffi      - `<prefix>_step` called once per state from Python through cffi (the SIL path),
+* c_native    - the c_runtime bench program (bench_main.c) linked with the generated controller, compiled
+                with the same flags as the cffi build (rpod.sil.cbuild.FLIGHT_FLAGS); it draws its own
+                varied inputs from the envelope and prints JSON,
+* onnxruntime - InferenceSession.run on a batch of 1 (one intra-op thread),
+* torch       - the deployed Torch module on a batch of 1 (one thread, inference mode).
+
+Each call is timed on its own (time.perf_counter_ns / clock_gettime(CLOCK_MONOTONIC)); the timer's own cost
+is included, not subtracted. Inputs are generated before the timed loop. Numbers are for the machine they
+were measured on (machine_info()); a shared machine adds noise to p99 and max.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import platform
+import shlex
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rpod.sil.cbuild import FLIGHT_FLAGS, CBuildError, find_compiler, _compiler_id
+
+BUDGET_NS = 1_000_000  # 1 ms per call
+WARMUP = 2000
+
+
+def stats(ns: np.ndarray) -> dict:
+    ns = np.asarray(ns, dtype=np.int64)
+    return {"median": float(np.median(ns)), "p99": float(np.percentile(ns, 99)), "max": float(ns.max()),
+            "mean": float(ns.mean()), "min": float(ns.min()), "calls": int(ns.size)}
+
+
+def machine_info() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = None
+    info = {"platform": platform.platform(), "machine": platform.machine(), "cpu": cpu,
+            "cores": os.cpu_count(), "python": platform.python_version(), "load_avg_1min": load}
+    try:
+        info["compiler"] = _compiler_id(find_compiler())
+    except CBuildError:
+        info["compiler"] = None
+    try:
+        import onnxruntime
+        import torch
+
+        info["onnxruntime"] = onnxruntime.__version__
+        info["torch"] = torch.__version__
+        info["numpy"] = np.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    return info
+
+
+def _timed_loop(fn, args: list, calls: int) -> np.ndarray:
+    """ns per call of fn(args[i % len(args)]), one timer pair around each call."""
+    pc = time.perf_counter_ns
+    ns = np.empty(calls, dtype=np.int64)
+    m = len(args)
+    for i in range(min(WARMUP, calls)):
+        fn(args[i % m])
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for i in range(calls):
+            a = args[i % m]
+            t0 = pc()
+            fn(a)
+            ns[i] = pc() - t0
+    finally:
+        if enabled:
+            gc.enable()
+    return ns
+
+
+def time_c_cffi(c_ctrl, inputs: np.ndarray) -> np.ndarray:
+    """Single-state calls of <prefix>_step through cffi; pointers into pre-generated inputs."""
+    ffi, info = c_ctrl.ffi, c_ctrl.info
+    buf = np.ascontiguousarray(inputs.reshape(-1, info.n_in), dtype=info.np_dtype)
+    base = ffi.cast(f"{info.ctype} *", ffi.from_buffer(buf))
+    ptrs = [base + i * info.n_in for i in range(len(buf))]
+    out = ffi.new(f"{info.ctype}[{info.n_out}]")
+    step = c_ctrl.built.step_fn()
+    pc = time.perf_counter_ns
+    ns = np.empty(len(ptrs), dtype=np.int64)
+    for p in ptrs[:WARMUP]:
+        step(p, out)
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for i, p in enumerate(ptrs):
+            t0 = pc()
+            step(p, out)
+            ns[i] = pc() - t0
+    finally:
+        if enabled:
+            gc.enable()
+    del buf  # (kept alive until here: the pointers borrow its memory)
+    return ns
+
+
+def time_onnxruntime(onnx_ctrl, inputs: np.ndarray) -> np.ndarray:
+    sess, name, out = onnx_ctrl.session, onnx_ctrl.input_name, [onnx_ctrl.output_name]
+    feeds = [{name: inputs[i:i + 1].astype(np.float32)} for i in range(len(inputs))]
+    run = sess.run
+    return _timed_loop(lambda f: run(out, f), feeds, len(feeds))
+
+
+def time_torch(torch_ctrl, inputs: np.ndarray) -> np.ndarray:
+    import torch
+
+    model = torch_ctrl.model
+    tensors = [torch.from_numpy(inputs[i:i + 1].astype(np.float32)) for i in range(len(inputs))]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.inference_mode():
+            return _timed_loop(model, tensors, len(tensors))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def native_bench(c_dir: str | os.PathLike, calls: int = 100000, flags: tuple[str, ...] = FLIGHT_FLAGS) -> dict:
+    """Compile the c_runtime bench against the generated controller (flight flags) and run it."""
+    from rpod.sil.cbuild import inspect_dir
+
+    info = inspect_dir(c_dir)
+    bench_src = info.c_dir / "bench_main.c"
+    if not bench_src.is_file():
+        raise CBuildError(f"{info.c_dir}: bench_main.c missing (the native bench ships with `rpod codegen` output)")
+    cc = find_compiler()
+    with tempfile.TemporaryDirectory(prefix="rpod-bench-") as tmp:
+        exe = Path(tmp) / "bench"
+        cmd = cc + list(flags) + ["-I", str(info.c_dir), str(bench_src)] + [str(s) for s in info.sources] + \
+            ["-o", str(exe), "-lm"]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise CBuildError(f"compiling the native bench failed ({shlex.join(cmd)}):\n{r.stderr.strip()}")
+        r = subprocess.run([str(exe), str(int(calls))], capture_output=True, text=True, timeout=600)
+        if r.returncode != 0:
+            raise CBuildError(f"the native bench failed (exit {r.returncode}): {r.stderr.strip()}")
+    try:
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+    except (json.JSONDecodeError, IndexError):
+        raise CBuildError(f"the native bench printed no JSON: {r.stdout[:200]!r}") from None
+    out = {"median": float(res["median_ns"]), "p99": float(res["p99_ns"]), "max": float(res["max_ns"]),
+           "mean": float(res.get("mean_ns", float("nan"))), "min": float(res.get("min_ns", float("nan"))),
+           "calls": int(res.get("calls", calls)), "timer_overhead_ns": res.get("timer_overhead_ns"),
+           "status": res.get("status"), "flags": list(flags), "command": shlex.join(cmd[:len(cc) + len(flags)])}
+    return out
+
+
+def measure(c_ctrl, onnx_ctrl, torch_ctrl, inputs: np.ndarray, calls: int = 100000) -> tuple[dict, dict]:
+    """Latency stats (ns) of all four paths, and the per-call samples of the three timed from Python."""
+    if calls <= 0:
+        raise ValueError(f"latency calls must be positive, got {calls}")
+    rng = np.random.default_rng(11)
+    x = np.asarray(inputs, dtype=np.float64)
+    x = x[rng.integers(0, len(x), size=calls)]  # inputs vary call to call, drawn before timing
+    samples = {"c_cffi": time_c_cffi(c_ctrl, x)}
+    native = native_bench(c_ctrl.info.c_dir, calls, c_ctrl.built.flags)
+    samples["onnxruntime"] = time_onnxruntime(onnx_ctrl, x)
+    samples["torch"] = time_torch(torch_ctrl, x)
+    lat = {"c_cffi": stats(samples["c_cffi"]), "c_native": native,
+           "onnxruntime": stats(samples["onnxruntime"]), "torch": stats(samples["torch"])}
+    return lat, samples

@@ -1,0 +1,165 @@
+"""`rpod report`: the paper's results section regenerated for the shipped policy.
+
+Tables put the paper's numbers beside ours (Monte Carlo statistics, the nominal-case comparison) and the
+figures follow the paper's: the LQR reference on the nominal case, learning curves, and a selection of
+Monte Carlo trajectories (port position, velocity, attitude, rates, commands).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rpod.baseline import BaselineController  # noqa: E402
+from rpod.fileio import write_text_atomic  # noqa: E402
+from rpod.initial import initial_states  # noqa: E402
+from rpod.lqr import lqr_reference, nominal_reference_trajectory  # noqa: E402
+from rpod.montecarlo import MCResult, format_table, simulate, summarize  # noqa: E402
+from rpod.paper import MONTE_CARLO, NOMINAL_COMPARISON  # noqa: E402
+from rpod.plant import port_state  # noqa: E402
+from rpod.rotations import euler321  # noqa: E402
+from rpod.train.policy import TorchPolicyController  # noqa: E402
+
+
+def plot_trajectories(res: MCResult, sc, path: Path, runs: list[int], title: str) -> Path:
+    """The paper's Monte Carlo figure: port position (I), CoM velocity, 3-2-1 attitude, rates, F and L."""
+    fig, axs = plt.subplots(3, 2, figsize=(11, 9), sharex=True)
+    panels = [("port position r_p [m]", None), ("velocity v [m/s]", None), ("Euler 3-2-1 [deg]", None),
+              ("body rates [deg/s]", None), ("force F [N]", None), ("torque L [N·m]", None)]
+    colors = ("tab:blue", "tab:orange", "tab:green")
+    for j, i in enumerate(runs):
+        n = int(res.lengths[i])
+        x = res.states[i, : n + 1]
+        u = res.actions[i, :n]
+        t = np.arange(n + 1) * res.dt
+        r_p, _ = port_state(x, sc)
+        e = np.rad2deg(np.unwrap(np.deg2rad(np.stack(euler321(x[:, 6:10]), -1)), axis=0))  # no +-180 jumps
+        series = [r_p, x[:, 3:6], e, np.rad2deg(x[:, 10:13]), u[:, 0:3], u[:, 3:6]]
+        for ax, s in zip(axs.flat, series):
+            tt = t if len(s) == len(t) else t[:-1]
+            for k in range(3):
+                ax.plot(tt, s[:, k], color=colors[k], lw=0.9, alpha=0.8,
+                        label=("xyz"[k] if j == 0 else None))
+    for ax, (label, _) in zip(axs.flat, panels):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axs[0, 0].legend(fontsize=8, ncol=3)
+    for ax in axs[-1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_nominal(sc, pol: MCResult, base: MCResult, path: Path) -> Path:
+    """Nominal case: CoM position and velocity of the policy and the baseline against the LQR reference."""
+    ref = nominal_reference_trajectory(sc)
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    for res, name, ls in ((pol, "policy", "-"), (base, "baseline", "--")):
+        n = int(res.lengths[0])
+        t = np.arange(n + 1) * res.dt
+        axs[0].plot(t, res.states[0, : n + 1, 0], ls, label=f"{name} x")
+        axs[1].plot(t, res.states[0, : n + 1, 3], ls, label=f"{name} v_x")
+    axs[0].plot(ref["t"], ref["r"][:, 0], ":", color="k", label="LQR reference x")
+    axs[1].plot(ref["t"], ref["v"][:, 0], ":", color="k", label="LQR reference v_x")
+    axs[0].axhline(sc.r_dock_com[0], color="0.5", lw=0.8)
+    axs[0].axvline(ref["time_to_dock_s"], color="0.5", lw=0.8)
+    axs[0].set_ylabel("CoM x [m]")
+    axs[1].set_ylabel("CoM v_x [m/s]")
+    for ax in axs:
+        ax.set_xlabel("time [s]")
+        ax.set_xlim(0, 160)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Nominal case: policy and baseline against the LQR reference (docked CoM x in grey)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _nominal_rows(sc, res: MCResult) -> dict:
+    s = summarize(res, sc)
+    return {"time_s": s["time_s"]["mean"], "final_vx_m_s": s["final_vx_m_s"]["mean"],
+            "final_att_err_deg": s["final_att_err_deg"]["mean"], "thrust_Ns": s["thrust_Ns"]["mean"],
+            "torque_Nms": s["torque_Nms"]["mean"]}
+
+
+def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed: int = 2026) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ctrl = TorchPolicyController(policy)
+    sc = ctrl.sc
+    base = BaselineController(sc)
+
+    x0 = initial_states(sc, "test", runs, seed)
+    mc_pol = simulate(ctrl, x0, sc, sc.test_episode_s)
+    mc_base = simulate(base, x0, sc, sc.test_episode_s)
+    s_pol, s_base = summarize(mc_pol, sc), summarize(mc_base, sc)
+    nom = initial_states(sc, "nominal", 1, 0)
+    n_pol, n_base = simulate(ctrl, nom, sc, sc.test_episode_s), simulate(base, nom, sc, sc.test_episode_s)
+    ref = nominal_reference_trajectory(sc)
+    figs = {
+        "mc": plot_trajectories(mc_pol, sc, out / "mc_trajectories.png", list(range(5)),
+                                "Five Monte Carlo trajectories of the policy (testing range)"),
+        "nominal": plot_nominal(sc, n_pol, n_base, out / "nominal_vs_lqr.png"),
+    }
+    card_dir = Path(policy).parent
+    for png in ("learning_scores.png", "learning_kl.png"):
+        if (card_dir / png).exists():
+            shutil.copyfile(card_dir / png, out / png)
+            figs[png[:-4]] = out / png
+    card = json.loads((card_dir / "results.json").read_text()) if (card_dir / "results.json").exists() else {}
+
+    nominal = {"rpod policy": _nominal_rows(sc, n_pol), "rpod baseline": _nominal_rows(sc, n_base),
+               **{f"paper {k.replace('_', ' ')}": v for k, v in NOMINAL_COMPARISON.items()}}
+    k = lqr_reference(sc).gains
+    lines = [
+        "# rpod results — the paper's results section, regenerated",
+        "",
+        f"Policy `{policy}`; scenario `{sc.name}` (hash `{sc.hash}`). Paper: Oestreich, Linares & Gondhalekar.",
+        "",
+        "## LQR reference (nominal case)",
+        "",
+        f"Per-axis discrete LQR on the double integrator (dt = {sc.dt} s), origin {list(lqr_reference(sc).origin)} m "
+        f"(docked CoM + {list(sc.lqr_origin_offset)} m). Gains [k_pos, k_vel]: x {k[0].round(5).tolist()}, "
+        f"y/z {k[1].round(5).tolist()}. Nominal reference reaches the docking point after "
+        f"**{ref['time_to_dock_s']:.1f} s** (paper: designed for 105 s) at v_x = {ref['v_x_at_dock_m_s']:.3f} m/s, "
+        f"peak force {ref['peak_force_N']:.0f} N.",
+        "",
+        "![nominal](nominal_vs_lqr.png)",
+        "",
+        "## Learning",
+        "",
+    ]
+    if card:
+        lines += [f"{card.get('run_env_steps', 0):,} env steps, {card.get('run_episodes', 0):,} episodes, "
+                  f"{card.get('run_wall_time_s', 0):.0f} s on {card.get('machine', '?')} (the paper: 600,000 episodes "
+                  "on a cluster). Selected policy: see models/apollo/MODEL_CARD.md.", ""]
+    lines += ["![scores](learning_scores.png)", "", "![kl](learning_kl.png)", "",
+              f"## Monte Carlo test ({runs} runs from the testing range, seed {seed})", "",
+              format_table(s_pol, MONTE_CARLO, title="### rpod policy (paper's numbers beside)"), "",
+              format_table(s_base, MONTE_CARLO, title="### rpod classical baseline, same runs"), "",
+              "![mc](mc_trajectories.png)", "",
+              "## Nominal case against the paper's policy and GPOPS-II solutions", "",
+              "| | time (s) | final v_x (m/s) | final attitude error (deg) | thrust (N·s) | torque (N·m·s) |",
+              "|---|---|---|---|---|---|"]
+    for name, row in nominal.items():
+        lines.append(f"| {name} | {row['time_s']:.4g} | {row['final_vx_m_s']:.3g} | {row['final_att_err_deg']:.3g} | "
+                     f"{row['thrust_Ns']:,.0f} | {row['torque_Nms']:,.0f} |")
+    lines += ["", "rpod does not re-solve the paper's GPOPS-II problems; their rows are the paper's numbers.", ""]
+    write_text_atomic(out / "report.md", "\n".join(lines))
+    result = {"monte_carlo": {"policy": s_pol, "baseline": s_base, "paper": MONTE_CARLO}, "nominal": nominal,
+              "lqr_reference": {k_: ref[k_] for k_ in ("time_to_dock_s", "v_x_at_dock_m_s", "peak_force_N")},
+              "figures": {k_: str(v) for k_, v in figs.items()}, "report": str(out / "report.md")}
+    write_text_atomic(out / "report.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
+    return result
