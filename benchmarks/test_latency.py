@@ -83,3 +83,24 @@ def test_native_c_bench(benchmark, artifacts, machine):
     RESULTS["c_native"] = {"median": res["median"], "p99": res["p99"], "max": res["max"], "calls": res["calls"],
                            "source": "bench_main.c, clock_gettime per call"}
     assert res["median"] < 1e6  # the generous budget
+
+
+def test_native_c_bench_x86_64_v3(benchmark, artifacts, machine):
+    """The same bench built for x86-64-v3 (AVX2) instead of the baseline x86-64 (SSE2). Still -O2 and
+    -ffp-contract=off, so no multiply-add is fused: the outputs (the bench's checksum) are bit-identical."""
+    import platform
+
+    from rpod.sil.latency import native_bench
+
+    if platform.machine() != "x86_64":
+        import pytest
+
+        pytest.skip("x86-64 only")
+    c = artifacts[2]
+    base = native_bench(c.info.c_dir, 100000, c.built.flags)
+    res = benchmark.pedantic(native_bench, args=(c.info.c_dir, 100000, (*c.built.flags, "-march=x86-64-v3")),
+                             rounds=1, iterations=1)
+    assert res["checksum"] == base["checksum"]
+    print(f"\nnative bench x86-64-v3: median {res['median']:.0f} ns, p99 {res['p99']:.0f} ns per call")
+    RESULTS["c_native_x86_64_v3"] = {"median": res["median"], "p99": res["p99"], "max": res["max"],
+                                     "calls": res["calls"], "source": "bench_main.c, -march=x86-64-v3"}

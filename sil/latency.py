@@ -163,7 +163,8 @@ def native_bench(c_dir: str | os.PathLike, calls: int = 100000, flags: tuple[str
     out = {"median": float(res["median_ns"]), "p99": float(res["p99_ns"]), "max": float(res["max_ns"]),
            "mean": float(res.get("mean_ns", float("nan"))), "min": float(res.get("min_ns", float("nan"))),
            "calls": int(res.get("calls", calls)), "timer_overhead_ns": res.get("timer_overhead_ns"),
-           "status": res.get("status"), "flags": list(flags), "command": shlex.join(cmd[:len(cc) + len(flags)])}
+           "status": res.get("status"), "checksum": res.get("checksum"), "flags": list(flags),
+           "command": shlex.join(cmd[:len(cc) + len(flags)])}
     return out
 
 
