@@ -214,7 +214,7 @@ REGISTER.append(_reg_pipeline)
 def cmd_report(args: argparse.Namespace) -> dict:
     from rpod.sil.paper_report import build_report
 
-    res = build_report(args.policy, args.out, runs=args.runs, seed=args.seed)
+    res = build_report(args.policy, args.out, runs=args.runs, seed=args.seed, optimal_dir=args.optimal_dir)
     mc = res["monte_carlo"]["policy"]
     print(f"wrote {res['report']} (+ figures): policy docked {mc['docked']}/{mc['runs']} of the testing range, "
           f"mean time {mc['time_s']['mean']:.1f} s")
@@ -227,8 +227,56 @@ def _reg_report(sub: argparse._SubParsersAction, common: Callable) -> None:
     p.add_argument("--out", default="build/report", help="output folder (default: %(default)s)")
     p.add_argument("--runs", type=int, default=1000)
     p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--optimal-dir", default="build/optimal",
+                   help="folder with `rpod optimal --json` results reward.json / effort.json (default: %(default)s)")
     common(p)
     p.set_defaults(func=cmd_report)
 
 
 REGISTER.append(_reg_report)
+
+
+def cmd_optimal(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from rpod.config import load_scenario
+    from rpod.fileio import atomic_output
+    from rpod.optimal import solve, summarize_solution
+    from rpod.paper import NOMINAL_COMPARISON
+
+    if args.case != "nominal":
+        raise CommandError(f"unknown case '{args.case}' (the paper's comparison is on 'nominal')")
+    sc = load_scenario(args.config)
+    res = solve(sc, args.objective, args.tf, max_iter=args.max_iter, progress=not args.quiet)
+    out = summarize_solution(res, sc)
+    out.update({"objective_kind": args.objective, "case": args.case, "tf_s": args.tf})
+    paper = NOMINAL_COMPARISON["optimal_reward" if args.objective == "reward" else "optimal_effort"]
+    print(f"optimal control, nominal case, objective '{args.objective}', tf = {args.tf:g} s: "
+          f"{'converged' if res.success else 'NOT converged (' + res.message + ')'} after {res.iterations} "
+          f"iterations, {res.wall_time_s:.0f} s; docks at tf: {out['docked_at_tf']}")
+    print("| | ours | paper (GPOPS-II) |\n|---|---|---|")
+    for key in ("thrust_Ns", "torque_Nms", "final_vx_m_s", "final_att_err_deg"):
+        print(f"| {key} | {out[key]:.4g} | {paper[key]:.4g} |")
+    if args.save:
+        with atomic_output(args.save, suffix=".npz") as tmp:
+            np.savez_compressed(tmp, states=res.states, actions=res.actions)
+    return out
+
+
+def _reg_optimal(sub: argparse._SubParsersAction, common: Callable) -> None:
+    from rpod.config import DEFAULT_CONFIG
+
+    p = sub.add_parser("optimal", help="fixed-final-time optimal control on the nominal case (the paper's "
+                                       "GPOPS-II comparison), by single shooting with SLSQP")
+    p.add_argument("--case", default="nominal")
+    p.add_argument("--objective", choices=("reward", "effort"), default="reward",
+                   help="reward: the RL shaping terms; effort: sum |u| dt (default: %(default)s)")
+    p.add_argument("--tf", type=float, default=105.0, help="final time in s (default: %(default)s)")
+    p.add_argument("--max-iter", type=int, default=200)
+    p.add_argument("--save", metavar="TRAJ.npz", help="save states and actions")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG))
+    common(p)
+    p.set_defaults(func=cmd_optimal)
+
+
+REGISTER.append(_reg_optimal)

@@ -94,7 +94,10 @@ def _nominal_rows(sc, res: MCResult) -> dict:
             "torque_Nms": s["torque_Nms"]["mean"]}
 
 
-def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed: int = 2026) -> dict:
+def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed: int = 2026,
+                 optimal_dir: str | Path | None = None) -> dict:
+    """Write report.md, report.json and the figures to out_dir. Results of `rpod optimal --json
+    <optimal_dir>/{reward,effort}.json` join the nominal-case table when present."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctrl = TorchPolicyController(policy)
@@ -122,6 +125,10 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
 
     nominal = {"rpod policy": _nominal_rows(sc, n_pol), "rpod baseline": _nominal_rows(sc, n_base),
                **{f"paper {k.replace('_', ' ')}": v for k, v in NOMINAL_COMPARISON.items()}}
+    for kind in ("reward", "effort"):
+        f = Path(optimal_dir) / f"{kind}.json" if optimal_dir else None
+        if f is not None and f.exists():
+            nominal[f"rpod optimal {kind} (SLSQP)"] = json.loads(f.read_text())
     k = lqr_reference(sc).gains
     lines = [
         "# rpod results — the paper's results section, regenerated",
@@ -156,7 +163,9 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
     for name, row in nominal.items():
         lines.append(f"| {name} | {row['time_s']:.4g} | {row['final_vx_m_s']:.3g} | {row['final_att_err_deg']:.3g} | "
                      f"{row['thrust_Ns']:,.0f} | {row['torque_Nms']:,.0f} |")
-    lines += ["", "rpod does not re-solve the paper's GPOPS-II problems; their rows are the paper's numbers.", ""]
+    lines += ["", "Paper rows are the paper's numbers (GPOPS-II). `rpod optimal --objective reward|effort` solves the "
+              "same two problems for rpod's scenario (single shooting through the plant, SLSQP); its rows appear "
+              "when their JSON is passed with `--optimal-dir`.", ""]
     write_text_atomic(out / "report.md", "\n".join(lines))
     result = {"monte_carlo": {"policy": s_pol, "baseline": s_base, "paper": MONTE_CARLO}, "nominal": nominal,
               "lqr_reference": {k_: ref[k_] for k_ in ("time_to_dock_s", "v_x_at_dock_m_s", "peak_force_N")},
