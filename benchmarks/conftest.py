@@ -29,17 +29,9 @@ def sc():
 def bench_policy(tmp_path_factory, sc) -> Path:
     if SHIPPED.exists():
         return SHIPPED
-    from rpod.train.checkpoint import atomic_save
-    from rpod.train.config import train_config_from_table
-    from rpod.train.ppo import docking_trainer
+    from rpod.train.run import train_smoke_policy
 
-    cfg = train_config_from_table(sc.train, num_envs=32, rollout_steps=16, minibatches=2, epochs=2)
-    out = tmp_path_factory.mktemp("bench_policy")
-    tr = docking_trainer(sc, cfg, out, seed=0)
-    tr.evaluate = None
-    tr.train(total_steps=32 * 16 * 3, progress=False, tensorboard=False)
-    atomic_save(tr.policy_payload(), out / "policy.pt")
-    return out / "policy.pt"
+    return train_smoke_policy(tmp_path_factory.mktemp("bench_policy"))
 
 
 @pytest.fixture(scope="session")

@@ -6,25 +6,10 @@ import torch
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
+import reference
 from rpod.initial import initial_states
 from rpod.plant import collided, docked, gate_margins, port_state, step
 from rpod.rotations import euler321, quat_from_euler321, quat_to_matrix
-
-
-def ref_rhs(sc, u_sat):
-    """The equations of motion written independently with scipy's rotation matrices."""
-    J, Jinv = np.asarray(sc.inertia), np.linalg.inv(sc.inertia)
-
-    def f(t, y):
-        q = y[6:10] / np.linalg.norm(y[6:10])
-        R = Rotation.from_quat(q, scalar_first=True).as_matrix()
-        w = y[10:13]
-        qw, qx, qy, qz = q
-        omega = np.array([[-qx, -qy, -qz], [qw, -qz, qy], [qz, qw, -qx], [-qy, qx, qw]])  # paper's Omega
-        L_b = R.T @ u_sat[3:6]
-        return np.concatenate([y[3:6], u_sat[0:3] / sc.mass, 0.5 * omega @ w,
-                               Jinv @ (L_b - np.cross(w, J @ w))])
-    return f
 
 
 def random_states(sc, n, rng):
@@ -39,7 +24,7 @@ def test_one_step_matches_tight_ode_solve(sc, rng):
     xs = step(x0, u, 1.0, sc)
     for i in range(12):
         u_sat = np.clip(u[i], -sc.action_limit, sc.action_limit)
-        sol = solve_ivp(ref_rhs(sc, u_sat), (0.0, 1.0), x0[i], method="DOP853", rtol=1e-12, atol=1e-13)
+        sol = solve_ivp(reference.rhs(sc, u_sat), (0.0, 1.0), x0[i], method="DOP853", rtol=1e-12, atol=1e-13)
         y = sol.y[:, -1]
         y[6:10] /= np.linalg.norm(y[6:10])
         if y[6:10] @ sc.q_ref < 0:

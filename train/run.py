@@ -34,3 +34,18 @@ def run_training(config: str | Path, out: str | Path, resume: bool = False, tota
     summary["policy"] = str(out / "policy.pt")
     summary["checkpoint"] = str(ckpt)
     return summary
+
+
+def train_smoke_policy(out_dir: str | Path, seed: int = 0) -> Path:
+    """A briefly trained policy of the shipped architecture (seconds; it does not dock), for tests and
+    benchmarks of export, codegen and SIL that need a real policy file but not a good one."""
+    from rpod.train.checkpoint import atomic_save
+
+    sc = load_scenario()
+    cfg = train_config_from_table(sc.train, num_envs=32, rollout_steps=16, minibatches=2, epochs=2)
+    trainer = docking_trainer(sc, cfg, out_dir, seed=seed)
+    trainer.evaluate = None  # no edge-case test: write the policy file directly
+    trainer.train(total_steps=32 * 16 * 3, progress=False, tensorboard=False)
+    path = Path(out_dir) / "policy.pt"
+    atomic_save(trainer.policy_payload(), path)
+    return path
