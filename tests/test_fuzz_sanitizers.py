@@ -12,6 +12,26 @@ from rpod.config import REPO_ROOT
 HARNESS = REPO_ROOT / "c_runtime" / "fuzz" / "fuzz_step.c"
 
 
+def _libfuzzer_available() -> bool:
+    """clang plus its libFuzzer/ASan/UBSan runtime (a separate Debian package, libclang-rt-*-dev)."""
+    if shutil.which("clang") is None:
+        return False
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        src = Path(d) / "probe.c"
+        src.write_text("#include <stddef.h>\n#include <stdint.h>\n"
+                       "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n) { (void)d; (void)n; return 0; }\n")
+        r = subprocess.run(["clang", "-fsanitize=fuzzer,address,undefined", str(src), "-o", str(Path(d) / "p")],
+                           capture_output=True)
+        return r.returncode == 0
+
+
+needs_libfuzzer = pytest.mark.skipif(not _libfuzzer_available(),
+                                     reason="clang with its libFuzzer/sanitizer runtime (libclang-rt-*-dev) not installed")
+
+
 def _fuzz_binary(c_dir, work):
     manifest = json.loads((c_dir / "manifest.json").read_text())
     limits = manifest["output_limits"]
@@ -28,7 +48,7 @@ def _fuzz_binary(c_dir, work):
     return exe, limits
 
 
-@pytest.mark.skipif(shutil.which("clang") is None, reason="clang (with libFuzzer) not installed")
+@needs_libfuzzer
 def test_libfuzzer_with_asan_ubsan(small_c_dir, tmp_path):
     _, c_dir = small_c_dir
     exe, limits = _fuzz_binary(c_dir, tmp_path)
@@ -41,7 +61,7 @@ def test_libfuzzer_with_asan_ubsan(small_c_dir, tmp_path):
     assert "Done 40000 runs" in run.stderr
 
 
-@pytest.mark.skipif(shutil.which("clang") is None, reason="clang (with libFuzzer) not installed")
+@needs_libfuzzer
 def test_harness_catches_a_contract_violation(small_c_dir, tmp_path):
     """The harness is not vacuous: a controller that lets NaN through is caught within the run."""
     _, c_dir = small_c_dir
