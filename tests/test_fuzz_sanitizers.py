@@ -1,5 +1,6 @@
-"""The generated C under libFuzzer with AddressSanitizer and UndefinedBehaviorSanitizer, and under
-valgrind: no crash, no UB, no contract violation (c_runtime/fuzz/fuzz_step.c lists the invariants)."""
+"""The generated C under libFuzzer with AddressSanitizer and UndefinedBehaviorSanitizer (no crash, no UB,
+no breach of the header's contract: c_runtime/fuzz/fuzz_step.c lists the invariants), under valgrind's
+memcheck, and through cppcheck."""
 
 import json
 import shutil
@@ -79,3 +80,25 @@ def test_harness_catches_a_contract_violation(small_c_dir, tmp_path):
                          timeout=300, cwd=tmp_path)
     assert run.returncode != 0
     assert "deadly signal" in run.stderr or "ILL" in run.stderr
+
+
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed")
+def test_valgrind_memcheck_clean(small_c_dir, tmp_path):
+    """The native bench (varied inputs) under memcheck: no invalid read/write, no uninitialised use."""
+    _, c_dir = small_c_dir
+    exe = tmp_path / "bench"
+    subprocess.run(["gcc", "-O1", "-g", "-std=c99", "-ffp-contract=off", f"-I{c_dir}", str(c_dir / "bench_main.c"),
+                    str(c_dir / "rpod_policy.c"), "-o", str(exe)], check=True, capture_output=True)
+    run = subprocess.run(["valgrind", "--error-exitcode=3", "--track-origins=yes", "--quiet", str(exe), "2000"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert '"calls": 2000' in run.stdout
+
+
+@pytest.mark.skipif(shutil.which("cppcheck") is None, reason="cppcheck not installed")
+def test_cppcheck_clean(small_c_dir):
+    _, c_dir = small_c_dir
+    run = subprocess.run(["cppcheck", "--error-exitcode=1", "--enable=warning,portability,performance",
+                          "--std=c99", "--inline-suppr", "--quiet", f"-I{c_dir}", str(c_dir / "rpod_policy.c")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
