@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.rpod-installed
 
-.PHONY: setup test pipeline bench train clean
+.PHONY: setup test lint pipeline bench train clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,9 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check rpod train export sil tests benchmarks
 
 pipeline: $(STAMP)
 	$(BIN)/rpod pipeline --out build/

@@ -37,7 +37,7 @@ def _fuzz_binary(c_dir, work):
     manifest = json.loads((c_dir / "manifest.json").read_text())
     limits = manifest["output_limits"]
     n_in, n_out = manifest["c_api"]["n_in"], manifest["c_api"]["n_out"]
-    defs = [f"-DFUZZ_HEADER=\"rpod_policy.h\"", "-DFUZZ_STEP=rpod_policy_step",
+    defs = ["-DFUZZ_HEADER=\"rpod_policy.h\"", "-DFUZZ_STEP=rpod_policy_step",
             f"-DFUZZ_N_IN={n_in}", f"-DFUZZ_N_OUT={n_out}"]
     if limits:
         defs.append("-DFUZZ_LIMITS={" + ",".join(f"{float(v)!r}f" for v in limits) + "}")

@@ -1,7 +1,6 @@
 """The plant against independent references: scipy's ODE solver and rotations, and conservation laws."""
 
 import numpy as np
-import pytest
 import torch
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation

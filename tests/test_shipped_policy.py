@@ -1,7 +1,6 @@
 """The shipped reference policy (models/apollo/policy.pt) does what its model card says."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
