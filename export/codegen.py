@@ -201,6 +201,9 @@ class _Emitter:
         self._const_names: dict[tuple[str, bytes], str] = {}
         self.layers: list[dict[str, Any]] = []
         self.op_list: list[dict[str, Any]] = []
+        # values already known finite: the input (checked on entry), checked dense outputs, and what
+        # finiteness-preserving activations make of them; a dense layer re-checks only other inputs
+        self.finite: set[int] = {0}
 
     # -- arrays -------------------------------------------------------------------------------
 
@@ -285,7 +288,7 @@ class _Emitter:
         w, bias = self._dense_arrays(j, op)
         s = self.p.sfx
         self.body.append(f"    /* Dense {j}: {op.op_type} \"{_comment(op.node)}\", {n_in} -> {n_out} */")
-        if x.vid != 0:  # the input was checked on entry
+        if x.vid not in self.finite:
             self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_in}u, {xb});")
         groups = n_in // 4
         if groups:
@@ -307,6 +310,7 @@ class _Emitter:
                 "    }",
             ]
         self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_out}u, {yb});")
+        self.finite.add(op.out)
 
     def _act(self, op: Op) -> None:
         x = op.args[0]
@@ -314,6 +318,8 @@ class _Emitter:
         src, dst = self.plan.buf[x.vid], self.plan.buf[op.out]
         n = self.plan.span[op.out]
         fn, s = op.attrs["fn"], self.p.sfx
+        if x.vid in self.finite and fn in ("tanh", "sigmoid", "relu", "clip"):  # finite in, finite out
+            self.finite.add(op.out)
         self.body.append(f"    /* {op.op_type} \"{_comment(op.node)}\" */")
         if fn == "leaky_relu":
             self.body.append(f"    rpod_mlp_leaky_relu_vec{s}({n}u, {self.p.expr(op.attrs['alpha'])}, {src}, {dst});")
