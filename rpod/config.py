@@ -12,6 +12,7 @@ import json
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -105,7 +106,10 @@ class Range:
 
 @dataclass(frozen=True, eq=False)  # identity hash: usable as a cache key
 class Scenario:
-    """The docking scenario. Arrays are read-only float64; angles in the names' units."""
+    """The docking scenario. Arrays are read-only float64; angles in the names' units.
+
+    Derived quantities (action limits, reference quaternions, docked CoM) are computed once per object:
+    the plant and the reward read them every step."""
 
     name: str
     path: str
@@ -159,31 +163,31 @@ class Scenario:
     train: dict = field(repr=False)
     table: dict = field(repr=False)  # the whole parsed TOML (stored in checkpoints)
 
-    @property
+    @cached_property
     def action_limit(self) -> np.ndarray:
         """[F limits (N), L limits (N*m)] per component: the +/-1 action scale."""
         return _ro(np.concatenate([self.force_limit, self.torque_limit]))
 
-    @property
+    @cached_property
     def q_des(self) -> np.ndarray:
         """Docked attitude quaternion (scalar-first Hamilton, B->I)."""
         from rpod.rotations import quat_from_euler321
 
         return _ro(quat_from_euler321(np.deg2rad(self.dock_euler_deg)))
 
-    @property
+    @cached_property
     def q_nominal(self) -> np.ndarray:
         from rpod.rotations import quat_from_euler321
 
         return _ro(quat_from_euler321(np.deg2rad(self.nominal_euler_deg)))
 
-    @property
+    @cached_property
     def q_ref(self) -> np.ndarray:
         """Hemisphere reference: the plant keeps q with q . q_ref >= 0 (DESIGN.md, quaternion sign)."""
         s = self.q_nominal + self.q_des
         return _ro(s / np.linalg.norm(s))
 
-    @property
+    @cached_property
     def r_dock_com(self) -> np.ndarray:
         """Centre-of-mass position at which the ports coincide in the docked attitude."""
         from rpod.rotations import quat_to_matrix

@@ -87,21 +87,22 @@ def step(x: Any, u: Any, dt: float | None = None, scenario: Scenario | None = No
     return normalize_quat(x, sc)
 
 
-def port_state(x: Any, scenario: Scenario | None = None) -> tuple[Any, Any]:
-    """Chaser port relative to the target port, in I: r_p = r + R r_c - r_t, v_p = v + R (w x r_c)."""
-    sc = _sc(scenario)
-    q = x[..., 6:10]
-    rc = B.const(x, np.broadcast_to(sc.port_body, x[..., 0:3].shape))
-    r_p = x[..., 0:3] + quat_rotate(q, rc) - B.const(x, sc.port_target)
-    v_p = x[..., 3:6] + quat_rotate(q, cross(x[..., 10:13], rc))
-    return r_p, v_p
+def _port_body(x: Any, sc: Scenario) -> Any:
+    return B.const(x, np.broadcast_to(sc.port_body, x[..., 0:3].shape))
 
 
 def port_position_inertial(x: Any, scenario: Scenario | None = None) -> Any:
-    """Chaser docking-port position in I (m)."""
+    """Chaser docking-port position in I (m): r + R r_c."""
     sc = _sc(scenario)
-    r_p, _ = port_state(x, sc)
-    return r_p + B.const(x, sc.port_target)
+    return x[..., 0:3] + quat_rotate(x[..., 6:10], _port_body(x, sc))
+
+
+def port_state(x: Any, scenario: Scenario | None = None) -> tuple[Any, Any]:
+    """Chaser port relative to the target port, in I: r_p = r + R r_c - r_t, v_p = v + R (w x r_c)."""
+    sc = _sc(scenario)
+    r_p = port_position_inertial(x, sc) - B.const(x, sc.port_target)
+    v_p = x[..., 3:6] + quat_rotate(x[..., 6:10], cross(x[..., 10:13], _port_body(x, sc)))
+    return r_p, v_p
 
 
 def _wrap_deg(a: Any) -> Any:
@@ -135,9 +136,12 @@ def docked(x: Any, scenario: Scenario | None = None) -> Any:
     return ok
 
 
+def in_collision_box(p: Any, scenario: Scenario | None = None) -> Any:
+    """True where a point p (..., 3) in I is strictly inside the target's collision box."""
+    sc = _sc(scenario)
+    return B.all_((p > B.const(p, sc.box_lo)) & (p < B.const(p, sc.box_hi)), -1)
+
+
 def collided(x: Any, scenario: Scenario | None = None) -> Any:
     """True where the chaser port point is strictly inside the target's collision box."""
-    sc = _sc(scenario)
-    p = port_position_inertial(x, sc)
-    inside = (p > B.const(p, sc.box_lo)) & (p < B.const(p, sc.box_hi))
-    return B.all_(inside, -1)
+    return in_collision_box(port_position_inertial(x, scenario), scenario)

@@ -20,7 +20,7 @@ import numpy as np
 from rpod import backend as B
 from rpod.config import Scenario
 from rpod.lqr import lqr_reference
-from rpod.plant import collided, docked, port_state
+from rpod.plant import docked, in_collision_box, port_position_inertial
 from rpod.rotations import attitude_error
 
 TERMS = ("lqr", "attitude", "control", "collision", "dock")
@@ -40,9 +40,10 @@ def reward_terms(x: Any, u_sat: Any, x_next: Any, scenario: Scenario, is_docked:
 
     control = -(u_sat * u_sat * B.const(u_sat, scenario.P)).sum(-1)
 
-    r_p, _ = port_state(x_next, scenario)
+    port = port_position_inertial(x_next, scenario)
+    r_p = port - B.const(port, scenario.port_target)
     dist = B.sqrt((r_p * r_p).sum(-1))
-    hit = collided(x_next, scenario)
+    hit = in_collision_box(port, scenario)
     penalty = scenario.c * B.sin((0.5 * np.pi / scenario.r_col) * dist)
     collision = B.where(hit, -penalty, penalty * 0.0)
 
