@@ -59,9 +59,9 @@ def states(sc) -> np.ndarray:
 
 @pytest.fixture(scope="session")
 def machine():
-    from rpod.sil.latency import machine_info
+    from rpod.sil.latency import bench_machine
 
-    return machine_info()
+    return bench_machine()
 
 
 def record(name: str, benchmark, machine: dict, **extra) -> None:
@@ -76,9 +76,9 @@ def record(name: str, benchmark, machine: dict, **extra) -> None:
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     if not RESULTS:
         return
-    from rpod.sil.latency import machine_info
+    from rpod.sil.latency import bench_machine
 
-    m = machine_info()
+    m = bench_machine()
     tr = terminalreporter
     tr.section("rpod latency summary (median per call)")
     tr.write_line(f"machine: {m['cpu']}, {m['cores']} cores, {m['platform']}, {m['compiler']}, "

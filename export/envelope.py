@@ -11,21 +11,19 @@ import numpy as np
 
 from rpod.config import Scenario
 from rpod.initial import edge_cases, initial_states
-from rpod.montecarlo import Controller, simulate
+from rpod.montecarlo import Controller, visited_states
 
 MARGIN_FRACTION = 0.1
 
 
-def visited_states(controller: Controller, scenario: Scenario, runs: int = 256, seed: int = 7) -> np.ndarray:
+def envelope_visits(controller: Controller, scenario: Scenario, runs: int = 256, seed: int = 7) -> np.ndarray:
     """All states along closed-loop runs from the training range and the edge cases (n, 13)."""
     x0 = np.concatenate([initial_states(scenario, "train", runs, seed), edge_cases(scenario)])
-    res = simulate(controller, x0, scenario, scenario.test_episode_s)
-    s = res.states.reshape(-1, 13)
-    return s[np.isfinite(s).all(1)]
+    return visited_states(controller, x0, scenario)
 
 
 def compute_envelope(controller: Controller, scenario: Scenario, runs: int = 256) -> dict:
-    s = visited_states(controller, scenario, runs)
+    s = envelope_visits(controller, scenario, runs)
     h = scenario.ranges["train"]
     box_lo = np.concatenate([scenario.nominal_r - h.r_m, scenario.nominal_v - h.v_m_s])
     box_hi = np.concatenate([scenario.nominal_r + h.r_m, scenario.nominal_v + h.v_m_s])

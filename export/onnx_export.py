@@ -32,11 +32,11 @@ class ExportError(RuntimeError):
 
 def verification_states(sc, controller, n_random: int = 4096, seed: int = 3) -> np.ndarray:
     """States to compare runtimes on: test and training ranges, closed-loop visits, and far outside."""
-    from rpod.export.envelope import visited_states
+    from rpod.export.envelope import envelope_visits
 
     rng = np.random.default_rng(seed)
     parts = [initial_states(sc, "test", n_random // 4, seed), initial_states(sc, "train", n_random // 4, seed + 1)]
-    vis = visited_states(controller, sc, runs=16, seed=seed)
+    vis = envelope_visits(controller, sc, runs=16, seed=seed)
     parts.append(vis[rng.choice(len(vis), size=min(len(vis), n_random // 4), replace=False)])
     wild = initial_states(sc, "train", n_random // 4, seed + 2)
     wild[:, 0:6] *= rng.uniform(-10, 10, (len(wild), 6))

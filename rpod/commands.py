@@ -212,7 +212,7 @@ REGISTER.append(_reg_pipeline)
 
 
 def cmd_report(args: argparse.Namespace) -> dict:
-    from rpod.sil.paper_report import build_report
+    from rpod.train.paper_report import build_report
 
     res = build_report(args.policy, args.out, runs=args.runs, seed=args.seed, optimal_dir=args.optimal_dir)
     mc = res["monte_carlo"]["policy"]

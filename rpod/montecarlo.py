@@ -76,6 +76,13 @@ def simulate(controller: Controller, x0: np.ndarray, scenario: Scenario, max_tim
     return MCResult(states, actions, lengths, is_docked, hit, scenario.dt)
 
 
+def visited_states(controller: Controller, x0: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """Every state (n, 13) a controller visits flying test_episode_s from the rows of x0 (initial ones too)."""
+    res = simulate(controller, x0, scenario, scenario.test_episode_s)
+    s = res.states.reshape(-1, 13)
+    return s[np.isfinite(s).all(1)]
+
+
 def _stat(values: np.ndarray) -> dict:
     v = np.asarray(values, dtype=np.float64)
     mean, mx = v.mean(0), v.max(0)

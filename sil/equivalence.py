@@ -20,19 +20,12 @@ import numpy as np
 
 from rpod.config import Scenario
 from rpod.initial import initial_states
-from rpod.montecarlo import MCResult, simulate
+from rpod.montecarlo import MCResult, simulate, visited_states
 
 TOLERANCE_FRACTION = 1e-5  # of each actuator limit, per output
 
 
 # ------------------------------------------------------------------------------------------ states
-def visited(controller, sc: Scenario, runs: int, seed: int, range_name: str = "test") -> np.ndarray:
-    x0 = initial_states(sc, range_name, runs, seed)
-    res = simulate(controller, x0, sc, sc.test_episode_s)
-    s = res.states.reshape(-1, 13)
-    return s[np.isfinite(s).all(1)]
-
-
 def outside_states(sc: Scenario, envelope: dict | None, n: int, rng: np.random.Generator) -> np.ndarray:
     """States with 1-4 components pushed outside the envelope box (5 %-200 % of its span beyond an edge);
     half of them also get a uniformly random unit quaternion (either sign)."""
@@ -67,8 +60,9 @@ def open_loop_states(sc: Scenario, reference, n: int = 10000, seed: int = 2026,
         "test": initial_states(sc, "test", n_test, seed + 1),
         "train": initial_states(sc, "train", n_train, seed + 2),
     }
-    vis = np.concatenate([visited(reference, sc, visited_runs, seed + 3, "test"),
-                          visited(reference, sc, max(1, visited_runs // 2), seed + 4, "train")])
+    vis = np.concatenate([visited_states(reference, initial_states(sc, "test", visited_runs, seed + 3), sc),
+                          visited_states(reference, initial_states(sc, "train", max(1, visited_runs // 2), seed + 4),
+                                         sc)])
     groups["closed_loop"] = vis[rng.choice(len(vis), size=n_vis, replace=len(vis) < n_vis)]
     groups["outside"] = outside_states(sc, envelope, n_out, rng)
     pool = np.concatenate(list(groups.values()))

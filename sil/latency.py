@@ -9,7 +9,7 @@
 
 Each call is timed on its own (time.perf_counter_ns / clock_gettime(CLOCK_MONOTONIC)); the timer's own cost
 is included, not subtracted. Inputs are generated before the timed loop. Numbers are for the machine they
-were measured on (machine_info()); a shared machine adds noise to p99 and max.
+were measured on (bench_machine()); a shared machine adds noise to p99 and max.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 import gc
 import json
 import os
-import platform
 import shlex
 import subprocess
 import tempfile
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rpod.machine import machine_info
 from rpod.sil.cbuild import FLIGHT_FLAGS, CBuildError, find_compiler, _compiler_id
 
 BUDGET_NS = 1_000_000  # 1 ms per call
@@ -38,34 +38,13 @@ def stats(ns: np.ndarray) -> dict:
             "mean": float(ns.mean()), "min": float(ns.min()), "calls": int(ns.size)}
 
 
-def machine_info() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = None
-    info = {"platform": platform.platform(), "machine": platform.machine(), "cpu": cpu,
-            "cores": os.cpu_count(), "python": platform.python_version(), "load_avg_1min": load}
+def bench_machine() -> dict:
+    """rpod.machine.machine_info() plus the C compiler the latency is measured with."""
+    info = machine_info()
     try:
         info["compiler"] = _compiler_id(find_compiler())
     except CBuildError:
         info["compiler"] = None
-    try:
-        import onnxruntime
-        import torch
-
-        info["onnxruntime"] = onnxruntime.__version__
-        info["torch"] = torch.__version__
-        info["numpy"] = np.__version__
-    except ImportError:  # pragma: no cover
-        pass
     return info
 
 

@@ -17,33 +17,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from rpod import figures  # noqa: E402
 from rpod.config import Scenario  # noqa: E402
-from rpod.fileio import atomic_output, write_text_atomic  # noqa: E402
-from rpod.plant import ACTION_NAMES, port_state  # noqa: E402
-from rpod.rotations import euler321  # noqa: E402
+from rpod.figures import save_figure  # noqa: E402
+from rpod.fileio import write_text_atomic  # noqa: E402
+from rpod.plant import ACTION_NAMES  # noqa: E402
 
-AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
 LATENCY_COLORS = {"c_cffi": "tab:blue", "c_native": "tab:purple", "onnxruntime": "tab:orange", "torch": "tab:red"}
 LATENCY_LABELS = {"c_cffi": "C via cffi", "c_native": "C native", "onnxruntime": "ONNX Runtime, batch 1",
                   "torch": "Torch, batch 1"}
-
-
-def _save(fig, path: Path) -> str:
-    with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path.name
-
-
-def _traj_series(states: np.ndarray, actions: np.ndarray, length: int, sc: Scenario) -> dict:
-    x = states[: length + 1]
-    r_p, v_p = port_state(x, sc)
-    phi, theta, psi = euler321(x[:, 6:10])
-    eul = np.stack([phi, theta, psi], -1)
-    eul = np.rad2deg(np.unwrap(np.deg2rad(eul), axis=0))
-    eul -= 360.0 * np.round(eul[-1:] / 360.0)  # continuous in time, final value in [-180, 180]
-    return {"t": np.arange(length + 1) * sc.dt, "ta": np.arange(length) * sc.dt, "r_p": r_p, "v_p": v_p,
-            "euler": eul, "rate": np.rad2deg(x[:, 10:13]), "F": actions[:length, 0:3], "L": actions[:length, 3:6]}
 
 
 def plot_trajectories(runs, sc: Scenario, path: Path, n_show: int = 4) -> str:
@@ -53,31 +35,9 @@ def plot_trajectories(runs, sc: Scenario, path: Path, n_show: int = 4) -> str:
     n = len(runs.x0)
     worst = state_deviation(runs.torch, runs.c)["worst_run"]
     show = [worst] + [i for i in range(n) if i != worst][: n_show - 1]
-    panels = (("r_p", "port position r_p (m)"), ("v_p", "port velocity v_p (m/s)"),
-              ("euler", "attitude 3-2-1 [phi, theta, psi] (deg)"), ("rate", "body rates (deg/s)"),
-              ("F", "force command F (N)"), ("L", "torque command L (N m)"))
-    fig, axes = plt.subplots(3, 2, figsize=(12, 10), sharex=True)
-    for i in show:
-        for res, ls, lw in ((runs.torch, "-", 1.4), (runs.c, "--", 1.1)):
-            s = _traj_series(res.states[i], res.actions[i], int(res.lengths[i]), sc)
-            for ax, (key, _) in zip(axes.flat, panels):
-                t = s["ta"] if key in ("F", "L") else s["t"]
-                for k in range(3):
-                    ax.plot(t, s[key][:, k], ls, color=AXIS_COLORS[k], lw=lw, alpha=0.8)
-    for ax, (_, title) in zip(axes.flat, panels):
-        ax.set_title(title, fontsize=10)
-        ax.grid(alpha=0.3)
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
-    from matplotlib.lines import Line2D
-
-    handles = [Line2D([], [], color=c, label=lab) for c, lab in zip(AXIS_COLORS, ("x / phi", "y / theta", "z / psi"))]
-    handles += [Line2D([], [], color="k", ls="-", label="Torch"), Line2D([], [], color="k", ls="--", label="C (cffi)")]
-    fig.legend(handles=handles, loc="upper center", ncol=5, frameon=False)
-    fig.suptitle(f"Closed loop, testing range: {len(show)} of {n} runs (Torch solid, generated C dashed)",
-                 y=0.965, fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
-    return _save(fig, path)
+    return figures.plot_trajectories((("Torch", runs.torch, "-"), ("C (cffi)", runs.c, "--")), sc, show, path,
+                                     f"Closed loop, testing range: {len(show)} of {n} runs "
+                                     "(Torch solid, generated C dashed)")
 
 
 def plot_latency(samples: dict, latency: dict, budget_ns: float, path: Path) -> str:
@@ -112,7 +72,7 @@ def plot_latency(samples: dict, latency: dict, budget_ns: float, path: Path) -> 
     ax1.legend(fontsize=7, loc="upper right")
     ax2.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_open_loop(open_loop: dict, path: Path) -> str:
@@ -130,7 +90,7 @@ def plot_open_loop(open_loop: dict, path: Path) -> str:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _g(v: float) -> str:

@@ -25,7 +25,7 @@ import numpy as np
 
 from rpod.sil.controllers import CController, OnnxController, TorchController
 from rpod.sil.equivalence import closed_loop, open_loop, open_loop_states
-from rpod.sil.latency import BUDGET_NS, machine_info, measure
+from rpod.sil.latency import BUDGET_NS, bench_machine, measure
 
 OPEN_KEYS = ("samples", "max_abs_err_c_vs_torch", "max_abs_err_c_vs_onnx", "tolerance", "pass")
 CLOSED_KEYS = ("runs", "docked_torch", "docked_c", "outcome_mismatches", "max_state_dev", "pass")
@@ -128,7 +128,7 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
         "c_dir": str(c_ctrl.info.c_dir), "prefix": c_ctrl.info.prefix, "precision": c_ctrl.info.precision,
         "flags": list(c_ctrl.built.flags), "compiler": c_ctrl.built.compiler, "module": str(c_ctrl.built.path),
         "onnx": onnx_used, "seed": int(seed), "scenario": sc.name, "scenario_hash": sc.hash,
-        "machine": machine_info(),
+        "machine": bench_machine(),
         "timings_s": timings,
     }
     if out_dir is not None:

@@ -8,43 +8,21 @@ training range, beside the paper's numbers and the classical baseline's on the s
 from __future__ import annotations
 
 import json
-import platform
 import shutil
 from pathlib import Path
 
-from rpod.baseline import BaselineController
+from rpod.evaluation import EVALUATIONS, evaluate_policy
 from rpod.fileio import write_text_atomic
-from rpod.initial import initial_states
-from rpod.montecarlo import format_table, simulate, summarize
+from rpod.montecarlo import format_table
 from rpod.paper import MONTE_CARLO, TRAINING
 from rpod.train.checkpoint import load_policy
 from rpod.train.policy import TorchPolicyController
 
-EVALUATIONS = (("test", 1000, 2026), ("edge", 128, 0), ("train", 1000, 2026))
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
 
 def evaluate(policy: str | Path, progress: bool = False) -> dict:
-    """Monte Carlo of the policy and of the baseline on the same initial conditions."""
+    """The card's results: rpod.evaluation.evaluate_policy over EVALUATIONS, summarised per range."""
     ctrl = TorchPolicyController(policy)
-    sc = ctrl.sc
-    base = BaselineController(sc)
-    out: dict = {}
-    for rng, runs, seed in EVALUATIONS:
-        x0 = initial_states(sc, rng, runs, seed)
-        pol = summarize(simulate(ctrl, x0, sc, sc.test_episode_s, progress=progress, desc=f"policy {rng}"), sc)
-        bas = summarize(simulate(base, x0, sc, sc.test_episode_s, progress=progress, desc=f"baseline {rng}"), sc)
-        out[rng] = {"runs": runs, "seed": seed, "policy": pol, "baseline": bas}
-    return out
+    return {rng: e.summary(ctrl.sc) for rng, e in evaluate_policy(ctrl, ctrl.sc, EVALUATIONS, progress).items()}
 
 
 def _curve_row(history: list[dict], best_update: int) -> dict:
@@ -84,7 +62,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
         "run_wall_time_s": final.get("wall_time_s"),
         "run_episodes": final.get("episodes"),
         "edge_test_at_selection": meta.get("edge_test"),
-        "machine": f"{cpu_model()}, {meta.get('machine', '')}",
+        "machine": meta.get("machine"),  # the training machine, as recorded in the policy file
         "torch": meta.get("torch"),
         "git_commit": meta.get("git_commit"),
         "train_config": train_cfg,

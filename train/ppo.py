@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
 import subprocess
 import time
 from dataclasses import dataclass
@@ -38,6 +36,7 @@ import torch
 
 from rpod.config import Scenario
 from rpod.fileio import write_text_atomic
+from rpod.machine import machine_description
 from rpod.plant import collided, docked, step
 from rpod.reward import TERMS, reward_terms, split_rewards
 from rpod.train.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, atomic_save, load_file
@@ -56,10 +55,6 @@ def _git_commit() -> str:
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def machine_description() -> str:
-    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, {platform.system()}".strip()
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, last_value: torch.Tensor, dones: torch.Tensor,

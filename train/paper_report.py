@@ -17,50 +17,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rpod.baseline import BaselineController  # noqa: E402
+from rpod.evaluation import evaluate_policy  # noqa: E402
+from rpod.figures import plot_trajectories, save_figure  # noqa: E402
 from rpod.fileio import write_text_atomic  # noqa: E402
-from rpod.initial import initial_states  # noqa: E402
 from rpod.lqr import lqr_reference, nominal_reference_trajectory  # noqa: E402
-from rpod.montecarlo import MCResult, format_table, simulate, summarize  # noqa: E402
+from rpod.montecarlo import MCResult, format_table, summarize  # noqa: E402
 from rpod.paper import MONTE_CARLO, NOMINAL_COMPARISON  # noqa: E402
-from rpod.plant import port_state  # noqa: E402
-from rpod.rotations import euler321  # noqa: E402
 from rpod.train.policy import TorchPolicyController  # noqa: E402
 
 
-def plot_trajectories(res: MCResult, sc, path: Path, runs: list[int], title: str) -> Path:
-    """The paper's Monte Carlo figure: port position (I), CoM velocity, 3-2-1 attitude, rates, F and L."""
-    fig, axs = plt.subplots(3, 2, figsize=(11, 9), sharex=True)
-    panels = [("port position r_p [m]", None), ("velocity v [m/s]", None), ("Euler 3-2-1 [deg]", None),
-              ("body rates [deg/s]", None), ("force F [N]", None), ("torque L [N·m]", None)]
-    colors = ("tab:blue", "tab:orange", "tab:green")
-    for j, i in enumerate(runs):
-        n = int(res.lengths[i])
-        x = res.states[i, : n + 1]
-        u = res.actions[i, :n]
-        t = np.arange(n + 1) * res.dt
-        r_p, _ = port_state(x, sc)
-        e = np.rad2deg(np.unwrap(np.deg2rad(np.stack(euler321(x[:, 6:10]), -1)), axis=0))  # no +-180 jumps
-        series = [r_p, x[:, 3:6], e, np.rad2deg(x[:, 10:13]), u[:, 0:3], u[:, 3:6]]
-        for ax, s in zip(axs.flat, series):
-            tt = t if len(s) == len(t) else t[:-1]
-            for k in range(3):
-                ax.plot(tt, s[:, k], color=colors[k], lw=0.9, alpha=0.8,
-                        label=("xyz"[k] if j == 0 else None))
-    for ax, (label, _) in zip(axs.flat, panels):
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axs[0, 0].legend(fontsize=8, ncol=3)
-    for ax in axs[-1]:
-        ax.set_xlabel("time [s]")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def plot_nominal(sc, pol: MCResult, base: MCResult, path: Path) -> Path:
+def plot_nominal(sc, pol: MCResult, base: MCResult, path: Path) -> str:
     """Nominal case: CoM position and velocity of the policy and the baseline against the LQR reference."""
     ref = nominal_reference_trajectory(sc)
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
@@ -82,9 +48,7 @@ def plot_nominal(sc, pol: MCResult, base: MCResult, path: Path) -> Path:
         ax.legend(fontsize=8)
     fig.suptitle("Nominal case: policy and baseline against the LQR reference (docked CoM x in grey)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _nominal_rows(sc, res: MCResult) -> dict:
@@ -102,19 +66,16 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
     out.mkdir(parents=True, exist_ok=True)
     ctrl = TorchPolicyController(policy)
     sc = ctrl.sc
-    base = BaselineController(sc)
-
-    x0 = initial_states(sc, "test", runs, seed)
-    mc_pol = simulate(ctrl, x0, sc, sc.test_episode_s)
-    mc_base = simulate(base, x0, sc, sc.test_episode_s)
-    s_pol, s_base = summarize(mc_pol, sc), summarize(mc_base, sc)
-    nom = initial_states(sc, "nominal", 1, 0)
-    n_pol, n_base = simulate(ctrl, nom, sc, sc.test_episode_s), simulate(base, nom, sc, sc.test_episode_s)
+    ev = evaluate_policy(ctrl, sc, (("test", runs, seed), ("nominal", 1, 0)))
+    test, nom = ev["test"].summary(sc), ev["nominal"]
+    s_pol, s_base = test["policy"], test["baseline"]
+    n_pol, n_base = nom.policy, nom.baseline
     ref = nominal_reference_trajectory(sc)
+    shown = range(min(5, runs))
     figs = {
-        "mc": plot_trajectories(mc_pol, sc, out / "mc_trajectories.png", list(range(5)),
-                                "Five Monte Carlo trajectories of the policy (testing range)"),
-        "nominal": plot_nominal(sc, n_pol, n_base, out / "nominal_vs_lqr.png"),
+        "mc": out / plot_trajectories((("policy", ev["test"].policy, "-"),), sc, shown, out / "mc_trajectories.png",
+                                      f"{len(shown)} Monte Carlo trajectories of the policy (testing range)"),
+        "nominal": out / plot_nominal(sc, n_pol, n_base, out / "nominal_vs_lqr.png"),
     }
     card_dir = Path(policy).parent
     for png in ("learning_scores.png", "learning_kl.png"):

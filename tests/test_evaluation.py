@@ -1,0 +1,51 @@
+"""The one policy evaluation (`rpod ship`, `rpod report`), the visited-states sampler and the paper report."""
+
+import json
+
+import numpy as np
+
+from rpod.baseline import BaselineController
+from rpod.evaluation import evaluate_policy
+from rpod.initial import initial_states
+from rpod.montecarlo import simulate, summarize, visited_states
+
+
+def test_evaluate_policy_flies_each_case_from_its_initial_states(sc):
+    cases = (("test", 3, 11), ("nominal", 1, 0))
+    base = BaselineController(sc)
+    ev = evaluate_policy(base, sc, cases)  # the baseline as "policy": both columns must be the same flight
+    assert list(ev) == ["test", "nominal"]
+    for rng, runs, seed in cases:
+        ref = simulate(base, initial_states(sc, rng, runs, seed), sc, sc.test_episode_s)
+        e = ev[rng]
+        assert (e.runs, e.seed) == (runs, seed)
+        np.testing.assert_array_equal(e.policy.states, ref.states)
+        np.testing.assert_array_equal(e.baseline.states, ref.states)
+        s = e.summary(sc)
+        assert s["policy"] == summarize(ref, sc) == s["baseline"] and (s["runs"], s["seed"]) == (runs, seed)
+
+
+def test_visited_states_are_the_finite_states_of_the_runs(sc):
+    base = BaselineController(sc)
+    x0 = initial_states(sc, "train", 2, 5)
+    res = simulate(base, x0, sc, sc.test_episode_s)
+    vis = visited_states(base, x0, sc)
+    assert vis.shape == (int((res.lengths + 1).sum()), 13) and np.isfinite(vis).all()
+    np.testing.assert_array_equal(vis[0], x0[0])  # run 0 first, from its initial state
+    np.testing.assert_array_equal(vis[: res.lengths[0] + 1], res.states[0, : res.lengths[0] + 1])
+
+
+def test_paper_report_tables_are_the_policy_monte_carlo(small_policy, sc, tmp_path):
+    from rpod.train.paper_report import build_report
+    from rpod.train.policy import TorchPolicyController
+
+    res = build_report(small_policy, tmp_path / "rep", runs=3, seed=9, optimal_dir=tmp_path / "none")
+    ctrl = TorchPolicyController(small_policy)
+    ref = summarize(simulate(ctrl, initial_states(ctrl.sc, "test", 3, 9), ctrl.sc, ctrl.sc.test_episode_s), ctrl.sc)
+    on_disk = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert on_disk["monte_carlo"]["policy"] == json.loads(json.dumps(ref)) == json.loads(json.dumps(
+        res["monte_carlo"]["policy"]))
+    for f in res["figures"].values():
+        assert f.endswith(".png") and (tmp_path / "rep" / f.split("/")[-1]).stat().st_size > 1000
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "## Monte Carlo test (3 runs" in text and "| rpod policy |" in text and "| paper policy |" in text
