@@ -6,7 +6,6 @@ from __future__ import annotations
 import ctypes
 import importlib
 import json
-import shutil
 import subprocess
 import sys
 import types
@@ -44,10 +43,6 @@ def codegen_module() -> types.ModuleType:
             if str(ROOT / folder) not in list(mod.__path__):
                 mod.__path__.append(str(ROOT / folder))
         return importlib.import_module("rpod.export.codegen")
-
-
-def compilers() -> list[str]:
-    return [cc for cc in ("gcc", "clang") if shutil.which(cc)]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,7 +1,47 @@
+import os
+import shutil
+
 import numpy as np
 import pytest
 
 from rpod.config import load_scenario
+
+
+# Tools that .ci/run installs (apt): under CI=true a test that needs one of them fails when it is missing,
+# so CI cannot go green with whole test files skipped; on a developer's machine the test skips, saying why.
+CI_TOOLS = {
+    "gcc": "the C compiler of the build",
+    "clang": "apt: clang",
+    "cppcheck": "apt: cppcheck",
+    "valgrind": "apt: valgrind",
+    "arm-none-eabi-gcc": "apt: gcc-arm-none-eabi libnewlib-arm-none-eabi",
+    "qemu-system-arm": "apt: qemu-system-arm",
+    "libFuzzer runtime": "apt: libclang-rt-14-dev (clang's libFuzzer/ASan/UBSan runtime)",
+}
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def check_tool(name: str, present: bool | None = None) -> None:
+    """Return if tool `name` is there (on PATH unless `present` says); else fail under CI=true, skip locally."""
+    if name not in CI_TOOLS:
+        raise KeyError(f"{name!r} is not a tool .ci/run installs (CI_TOOLS)")
+    if present is None:
+        present = shutil.which(name) is not None
+    if present:
+        return
+    why = f"{name} not installed ({CI_TOOLS[name]})"
+    if in_ci():
+        pytest.fail(f"CI=true and {why}: .ci/run should have installed it", pytrace=False)
+    pytest.skip(why)
+
+
+@pytest.fixture(scope="session")
+def require_tool():
+    """check_tool as a fixture: `def test_x(require_tool): require_tool("valgrind")`."""
+    return check_tool
 
 
 @pytest.fixture(scope="session")

@@ -374,8 +374,9 @@ def test_torch_exported_policy(tmp_path):
 # build properties
 
 
-@pytest.mark.parametrize("cc", H.compilers())
-def test_strict_compile_and_no_external_symbols(policy, tmp_path, cc):
+@pytest.mark.parametrize("cc", ("gcc", "clang"))
+def test_strict_compile_and_no_external_symbols(require_tool, policy, tmp_path, cc):
+    require_tool(cc)
     cg.generate(policy["onnx"], tmp_path / "d", prefix="pd", precision="double")
     cg.generate(H.save(H.misc_model(), tmp_path / "misc.onnx"), tmp_path / "m", prefix="misc")
     for src in (policy["dir"] / "rpod_policy.c", tmp_path / "d" / "pd.c", tmp_path / "m" / "misc.c"):

@@ -2,6 +2,7 @@
 no breach of the header's contract: c_runtime/fuzz/fuzz_step.c lists the invariants), under valgrind's
 memcheck, and through cppcheck."""
 
+import functools
 import json
 import shutil
 import subprocess
@@ -13,10 +14,9 @@ from rpod.config import REPO_ROOT
 HARNESS = REPO_ROOT / "c_runtime" / "fuzz" / "fuzz_step.c"
 
 
-def _libfuzzer_available() -> bool:
-    """clang plus its libFuzzer/ASan/UBSan runtime (a separate Debian package, libclang-rt-*-dev)."""
-    if shutil.which("clang") is None:
-        return False
+@functools.lru_cache(maxsize=1)
+def _libfuzzer_links() -> bool:
+    """clang links a fuzzer with its libFuzzer/ASan/UBSan runtime (a separate Debian package, libclang-rt-*-dev)."""
     import tempfile
     from pathlib import Path
 
@@ -29,8 +29,10 @@ def _libfuzzer_available() -> bool:
         return r.returncode == 0
 
 
-needs_libfuzzer = pytest.mark.skipif(not _libfuzzer_available(),
-                                     reason="clang with its libFuzzer/sanitizer runtime (libclang-rt-*-dev) not installed")
+@pytest.fixture
+def libfuzzer(require_tool):
+    require_tool("clang")
+    require_tool("libFuzzer runtime", present=_libfuzzer_links())
 
 
 def _fuzz_binary(c_dir, work):
@@ -49,8 +51,7 @@ def _fuzz_binary(c_dir, work):
     return exe, limits
 
 
-@needs_libfuzzer
-def test_libfuzzer_with_asan_ubsan(small_c_dir, tmp_path):
+def test_libfuzzer_with_asan_ubsan(libfuzzer, small_c_dir, tmp_path):
     _, c_dir = small_c_dir
     exe, limits = _fuzz_binary(c_dir, tmp_path)
     assert limits, "the policy's manifest should carry the actuator limits"
@@ -62,8 +63,7 @@ def test_libfuzzer_with_asan_ubsan(small_c_dir, tmp_path):
     assert "Done 40000 runs" in run.stderr
 
 
-@needs_libfuzzer
-def test_harness_catches_a_contract_violation(small_c_dir, tmp_path):
+def test_harness_catches_a_contract_violation(libfuzzer, small_c_dir, tmp_path):
     """The harness is not vacuous: a controller that lets NaN through is caught within the run."""
     _, c_dir = small_c_dir
     broken = tmp_path / "c"
@@ -82,9 +82,9 @@ def test_harness_catches_a_contract_violation(small_c_dir, tmp_path):
     assert "deadly signal" in run.stderr or "ILL" in run.stderr
 
 
-@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed")
-def test_valgrind_memcheck_clean(small_c_dir, tmp_path):
+def test_valgrind_memcheck_clean(require_tool, small_c_dir, tmp_path):
     """The native bench (varied inputs) under memcheck: no invalid read/write, no uninitialised use."""
+    require_tool("valgrind")
     _, c_dir = small_c_dir
     exe = tmp_path / "bench"
     subprocess.run(["gcc", "-O1", "-g", "-std=c99", "-ffp-contract=off", f"-I{c_dir}", str(c_dir / "bench_main.c"),
@@ -95,8 +95,8 @@ def test_valgrind_memcheck_clean(small_c_dir, tmp_path):
     assert '"calls": 2000' in run.stdout
 
 
-@pytest.mark.skipif(shutil.which("cppcheck") is None, reason="cppcheck not installed")
-def test_cppcheck_clean(small_c_dir):
+def test_cppcheck_clean(require_tool, small_c_dir):
+    require_tool("cppcheck")
     _, c_dir = small_c_dir
     run = subprocess.run(["cppcheck", "--error-exitcode=1", "--enable=warning,portability,performance",
                           "--std=c99", "--inline-suppr", "--quiet", f"-I{c_dir}", str(c_dir / "rpod_policy.c")],

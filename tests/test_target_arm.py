@@ -1,6 +1,5 @@
 """The generated controller on Arm Cortex-M (QEMU): same status and bit-identical outputs as on x86-64."""
 
-import shutil
 import struct
 import subprocess
 
@@ -16,8 +15,14 @@ TARGETS = {
     "cortex-m7 (fpv5)": (["-mcpu=cortex-m7", "-mthumb", "-mfpu=fpv5-d16", "-mfloat-abi=hard"], "mps2-an500"),
 }
 TOOLS = ("arm-none-eabi-gcc", "qemu-system-arm")
-pytestmark = pytest.mark.skipif(any(shutil.which(t) is None for t in TOOLS),
-                                reason="needs gcc-arm-none-eabi, libnewlib-arm-none-eabi and qemu-system-arm")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _arm_tools(require_tool):
+    for tool in TOOLS:
+        require_tool(tool)
+
+
 FLAGS = ["-O2", "-std=c99", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror"]
 
 
