@@ -183,7 +183,7 @@ class Scenario:
 
     @cached_property
     def q_ref(self) -> np.ndarray:
-        """Hemisphere reference: the plant keeps q with q . q_ref >= 0 (DESIGN.md, quaternion sign)."""
+        """Hemisphere reference: the plant keeps q with q . q_ref >= 0 (docs/architecture.md, hemisphere rule)."""
         s = self.q_nominal + self.q_des
         return _ro(s / np.linalg.norm(s))
 

@@ -1,6 +1,6 @@
 """Batched 6-DOF rigid-body plant of the chaser (CSM) relative to the stationary target (LM).
 
-Conventions (DESIGN.md, "Physics conventions"):
+Conventions (docs/architecture.md, "Physics conventions"):
 
 * State x = [r (3), v (3), q (4), omega (3)]: CoM position and velocity in the target-centred inertial
   frame I (m, m/s), attitude quaternion (scalar-first Hamilton, R(q) maps B -> I), body rates (rad/s).
@@ -8,7 +8,7 @@ Conventions (DESIGN.md, "Physics conventions"):
   F/m drives v; L_B = R(q)^T L drives omega through Euler's equations
   omega_dot = J^-1 (L_B - omega x J omega); q_dot = 1/2 Omega(q) omega = 1/2 q (x) [0, omega].
 * Zero-order hold over dt, integrated by RK4 with `scenario.substeps` substeps; q renormalised after the
-  step and kept in the hemisphere q . q_ref >= 0 (sign flips change no physics, see DESIGN.md).
+  step and kept in the hemisphere q . q_ref >= 0 (sign flips change no physics, see docs/architecture.md).
 
 Every function takes one state (13,) or a batch (N, 13), as numpy float64 (the reference) or torch
 tensors (training); one definition of the equations serves both.

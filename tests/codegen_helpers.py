@@ -23,7 +23,7 @@ STRICT_FLAGS = [
     "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wvla", "-Wundef", "-Werror", "-ffp-contract=off",
 ]
 
-# Docking policy contract (DESIGN.md): 13 SI states in, 6 saturated actuator commands out.
+# Docking policy contract (docs/architecture.md): 13 SI states in, 6 saturated actuator commands out.
 LIMITS = np.array([790.8] * 3 + [2534.91] * 3)
 POLICY_DIMS = (13, 130, 88, 60, 6)
 Q_SLOTS = slice(6, 10)
@@ -73,7 +73,7 @@ def _scalar_const(name: str, value: float) -> onnx.NodeProto:
 
 
 def q_ref() -> np.ndarray:
-    """normalize(q0 + q_des): q0 = 180 deg pitch, q_des = -60 deg roll (DESIGN.md)."""
+    """normalize(q0 + q_des): q0 = 180 deg pitch, q_des = -60 deg roll (docs/architecture.md)."""
     q = np.array([0.0, 0.0, 1.0, 0.0]) + np.array([np.cos(np.radians(-30)), np.sin(np.radians(-30)), 0.0, 0.0])
     return q / np.linalg.norm(q)
 

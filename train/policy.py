@@ -4,7 +4,7 @@ This module is the single definition of what a trained policy computes at run ti
 (`rpod mc --controller torch`) flies it and `rpod export` traces it to ONNX, so ONNX Runtime and the
 generated C inherit exactly these steps:
 
-1. quaternion hemisphere flip: q -> -q when q . q_ref < 0 (q and -q are one attitude; DESIGN.md),
+1. quaternion hemisphere flip: q -> -q when q . q_ref < 0 (q and -q are one attitude; docs/architecture.md),
 2. input normalisation clip((x - mean) / std, -obs_clip, obs_clip) with the frozen training statistics,
 3. the actor MLP's mean action (deterministic, no sampling),
 4. clip to [-1, 1] and scale by the actuator limits -> [F (N), L (N*m)] in I.
