@@ -1,6 +1,7 @@
 """The one policy evaluation (`rpod ship`, `rpod report`), the visited-states sampler and the paper report."""
 
 import json
+import shutil
 
 import numpy as np
 
@@ -49,3 +50,39 @@ def test_paper_report_tables_are_the_policy_monte_carlo(small_policy, sc, tmp_pa
         assert f.endswith(".png") and (tmp_path / "rep" / f.split("/")[-1]).stat().st_size > 1000
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "## Monte Carlo test (3 runs" in text and "| rpod policy |" in text and "| paper policy |" in text
+
+
+def test_learning_curves_are_copied_when_present(tmp_path):
+    from rpod.train.curves import KL_PNG, SCORES_PNG, copy_learning_curves
+
+    src, dst = tmp_path / "run", tmp_path / "model"
+    src.mkdir()
+    dst.mkdir()
+    (src / KL_PNG).write_bytes(b"kl-figure")
+    assert copy_learning_curves(src, dst) == [dst / KL_PNG]
+    assert (dst / KL_PNG).read_bytes() == b"kl-figure" and not (dst / SCORES_PNG).exists()
+
+
+def test_model_card_results_are_the_policy_and_baseline_monte_carlo(small_policy, tmp_path, monkeypatch):
+    from rpod.train import model_card
+    from rpod.train.checkpoint import load_policy
+    from rpod.train.policy import TorchPolicyController
+
+    cases = (("test", 3, 4), ("edge", 128, 0), ("train", 2, 5))
+    monkeypatch.setattr(model_card, "EVALUATIONS", cases)  # the card's ranges, fewer runs
+    run = tmp_path / "run"  # a run folder: its policy file and history
+    run.mkdir()
+    shutil.copyfile(small_policy, run / "policy.pt")
+    (run / "history.json").write_text('[{"update": 1, "env_steps": 1536, "wall_time_s": 1.0, "episodes": 96}]')
+    info = model_card.write_model_card(run, tmp_path / "model")
+    ctrl = TorchPolicyController(small_policy)
+    base = BaselineController(ctrl.sc)
+    for rng, runs, seed in cases:
+        x0 = initial_states(ctrl.sc, rng, runs, seed)
+        got = info["results"][rng]
+        assert (got["runs"], got["seed"]) == (runs, seed)
+        assert got["policy"] == summarize(simulate(ctrl, x0, ctrl.sc, ctrl.sc.test_episode_s), ctrl.sc)
+        assert got["baseline"] == summarize(simulate(base, x0, ctrl.sc, ctrl.sc.test_episode_s), ctrl.sc)
+    assert info["machine"] == load_policy(small_policy).meta["machine"]  # the training machine, from the file
+    card = (tmp_path / "model" / "MODEL_CARD.md").read_text()
+    assert f"- Machine: {info['machine']};" in card and "| edge (128, 0) |" in card

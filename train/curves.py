@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+SCORES_PNG, KL_PNG = "learning_scores.png", "learning_kl.png"
 
 
 def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
@@ -41,7 +44,7 @@ def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
     ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower right")
     ax.set_title("Mean score per training batch, with its reward terms")
     fig.tight_layout()
-    p = out / "learning_scores.png"
+    p = out / SCORES_PNG
     fig.savefig(p, dpi=120)
     plt.close(fig)
     paths.append(p)
@@ -59,8 +62,17 @@ def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
         a.grid(alpha=0.3)
     axs[0].set_title("KL divergence, clip parameter and maximum action variance")
     fig.tight_layout()
-    p = out / "learning_kl.png"
+    p = out / KL_PNG
     fig.savefig(p, dpi=120)
     plt.close(fig)
     paths.append(p)
     return paths
+
+
+def copy_learning_curves(src_dir: str | Path, dst_dir: str | Path) -> list[Path]:
+    """Copy the learning-curve PNGs that src_dir holds (a run or a model folder) into dst_dir."""
+    copied = []
+    for name in (SCORES_PNG, KL_PNG):
+        if (Path(src_dir) / name).exists():
+            copied.append(Path(shutil.copyfile(Path(src_dir) / name, Path(dst_dir) / name)))
+    return copied

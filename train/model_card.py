@@ -16,6 +16,7 @@ from rpod.fileio import write_text_atomic
 from rpod.montecarlo import format_table
 from rpod.paper import MONTE_CARLO, TRAINING
 from rpod.train.checkpoint import load_policy
+from rpod.train.curves import copy_learning_curves
 from rpod.train.policy import TorchPolicyController
 
 
@@ -40,9 +41,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
     bundle = load_policy(src)
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(src, out / "policy.pt")
-    for png in ("learning_scores.png", "learning_kl.png"):
-        if (run / png).exists():
-            shutil.copyfile(run / png, out / png)
+    copy_learning_curves(run, out)
     history = json.loads((run / "history.json").read_text()) if (run / "history.json").exists() else []
     final = history[-1] if history else {}
     meta = bundle.meta

@@ -8,7 +8,6 @@ Monte Carlo trajectories (port position, velocity, attitude, rates, commands).
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import matplotlib
@@ -23,6 +22,7 @@ from rpod.fileio import write_text_atomic  # noqa: E402
 from rpod.lqr import lqr_reference, nominal_reference_trajectory  # noqa: E402
 from rpod.montecarlo import MCResult, format_table, summarize  # noqa: E402
 from rpod.paper import MONTE_CARLO, NOMINAL_COMPARISON  # noqa: E402
+from rpod.train.curves import copy_learning_curves  # noqa: E402
 from rpod.train.policy import TorchPolicyController  # noqa: E402
 
 
@@ -78,10 +78,8 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
         "nominal": out / plot_nominal(sc, n_pol, n_base, out / "nominal_vs_lqr.png"),
     }
     card_dir = Path(policy).parent
-    for png in ("learning_scores.png", "learning_kl.png"):
-        if (card_dir / png).exists():
-            shutil.copyfile(card_dir / png, out / png)
-            figs[png[:-4]] = out / png
+    for png in copy_learning_curves(card_dir, out):
+        figs[png.stem] = png
     card = json.loads((card_dir / "results.json").read_text()) if (card_dir / "results.json").exists() else {}
 
     nominal = {"rpod policy": _nominal_rows(sc, n_pol), "rpod baseline": _nominal_rows(sc, n_base),
