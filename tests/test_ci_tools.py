@@ -15,29 +15,28 @@ def empty_path(tmp_path, monkeypatch):
     return d
 
 
-@pytest.mark.parametrize("ci", ("true", "TRUE", "1"))
-def test_missing_tool_fails_under_ci(require_tool, empty_path, monkeypatch, ci):
-    monkeypatch.setenv("CI", ci)
-    with pytest.raises(pytest.fail.Exception, match=r"CI=true and valgrind not installed \(apt: valgrind\)"):
-        require_tool("valgrind")
-
-
-@pytest.mark.parametrize("ci", (None, "", "false"))
-def test_missing_tool_skips_locally_with_reason(require_tool, empty_path, monkeypatch, ci):
-    if ci is None:
+def set_ci(monkeypatch, value):
+    """CI=value in the environment; None: no CI variable at all."""
+    if value is None:
         monkeypatch.delenv("CI", raising=False)
     else:
-        monkeypatch.setenv("CI", ci)
-    with pytest.raises(pytest.skip.Exception, match=r"cppcheck not installed \(apt: cppcheck\)"):
-        require_tool("cppcheck")
+        monkeypatch.setenv("CI", value)
+
+
+@pytest.mark.parametrize("ci, outcome, message", [
+    *[(v, pytest.fail.Exception, r"CI=true and valgrind not installed \(apt: valgrind\): \.ci/run should")
+      for v in ("true", "TRUE", "1")],
+    *[(v, pytest.skip.Exception, r"^valgrind not installed \(apt: valgrind\)$") for v in (None, "", "false")],
+])
+def test_missing_tool_fails_under_ci_and_skips_locally(require_tool, empty_path, monkeypatch, ci, outcome, message):
+    set_ci(monkeypatch, ci)
+    with pytest.raises(outcome, match=message):
+        require_tool("valgrind")
 
 
 @pytest.mark.parametrize("ci", ("true", None))
 def test_present_tool_passes_both_ways(require_tool, empty_path, monkeypatch, ci):
-    if ci is None:
-        monkeypatch.delenv("CI", raising=False)
-    else:
-        monkeypatch.setenv("CI", ci)
+    set_ci(monkeypatch, ci)
     exe = empty_path / "qemu-system-arm"
     exe.write_text("#!/bin/sh\nexit 0\n")
     exe.chmod(exe.stat().st_mode | stat.S_IXUSR)
@@ -49,7 +48,7 @@ def test_present_tool_passes_both_ways(require_tool, empty_path, monkeypatch, ci
 
 def test_probe_result_overrides_path(require_tool, monkeypatch):
     """Runtimes that are not a program on PATH (libFuzzer) pass their probe's result."""
-    monkeypatch.setenv("CI", "true")
+    set_ci(monkeypatch, "true")
     assert require_tool("libFuzzer runtime", present=True) is None
     with pytest.raises(pytest.fail.Exception, match="libclang-rt-14-dev"):
         require_tool("libFuzzer runtime", present=False)
