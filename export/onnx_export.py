@@ -17,6 +17,7 @@ import onnx
 import torch
 
 import rpod
+from rpod.errors import RpodError
 from rpod.fileio import write_bytes_atomic
 from rpod.initial import initial_states
 from rpod.plant import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS
@@ -26,7 +27,7 @@ OPSET = 17
 TOLERANCE_FRACTION = 1e-5  # of each actuator limit
 
 
-class ExportError(RuntimeError):
+class ExportError(RpodError):
     pass
 
 

@@ -28,8 +28,10 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from rpod.errors import RpodError
 
-class CodegenError(Exception):
+
+class CodegenError(RpodError):
     """A model that cannot be turned into C; the message names the problem (and the node)."""
 
 

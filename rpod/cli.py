@@ -1,76 +1,38 @@
-"""The `rpod` command line. Every subcommand takes `--json PATH` for its machine-readable result.
+"""The `rpod` command line: `build_parser()` declares every subcommand, `main()` runs one.
 
-Errors a user can fix (bad config, bad file, failed check) print one line naming the problem and exit
-non-zero; nothing half-written is left behind (outputs go to a temp file, then are renamed).
+Each `cmd_*` function imports its stage when it runs, so `rpod --help` loads nothing but argparse and the
+default paths; the work itself lives in the stage modules, which never import this one. Every subcommand
+takes `--json PATH` for its machine-readable result (its return value).
+
+Errors a user can fix (rpod.errors.RpodError: bad config, bad file, failed check; or a missing file) print
+one line `rpod CMD: error: ...` and exit with the error's status; any other exception is a bug and keeps its
+traceback. Nothing half-written is left behind (outputs go to a temp file, then are renamed).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from pathlib import Path
-from typing import Any, Callable
 
-from rpod.config import DEFAULT_CONFIG, REPO_ROOT, ConfigError
-from rpod.fileio import write_text_atomic
-
-DEFAULT_POLICY = REPO_ROOT / "models" / "apollo" / "policy.pt"
+from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, REPO_ROOT
 
 
-class CommandError(RuntimeError):
-    """A failed check or unusable input: reported as `rpod: error: ...`, exit status 1 (or .status)."""
-
-    def __init__(self, message: str, status: int = 1) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-def write_json(path: str | Path, obj: Any) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
-
-
-# ---------------------------------------------------------------------------- controllers
-def make_controller(kind: str, scenario: Any, policy: str | None = None, onnx: str | None = None,
-                    c_dir: str | None = None) -> Callable:
-    """The one controller interface: states (n, 13) -> [F, L] (n, 6) in N and N*m."""
-    if kind == "baseline":
-        from rpod.baseline import BaselineController
-
-        return BaselineController(scenario)
-    if kind == "torch":
-        from rpod.train.policy import TorchPolicyController
-
-        return TorchPolicyController(policy or DEFAULT_POLICY, scenario)
-    if kind == "onnx":
-        if not onnx:
-            raise CommandError("--controller onnx needs --onnx FILE")
-        from rpod.sil.controllers import OnnxController
-
-        return OnnxController(onnx)
-    if kind == "c":
-        if not c_dir:
-            raise CommandError("--controller c needs --c-dir DIR (a directory written by `rpod codegen`)")
-        from rpod.sil.controllers import CController
-
-        return CController(c_dir)
-    raise CommandError(f"unknown controller '{kind}'")
-
-
-# ---------------------------------------------------------------------------- subcommands
+# ---------------------------------------------------------------------------- core
 def cmd_mc(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from rpod.config import load_scenario
+    from rpod.errors import InputError
     from rpod.initial import initial_states
     from rpod.montecarlo import format_table, save_npz, simulate, summarize
     from rpod.paper import MONTE_CARLO
+    from rpod.sil.controllers import make_controller
 
     sc = load_scenario(args.config)
     if args.runs <= 0:
-        raise CommandError(f"--runs must be positive, got {args.runs}")
+        raise InputError(f"--runs must be positive, got {args.runs}")
     if args.max_time <= 0:
-        raise CommandError(f"--max-time must be positive, got {args.max_time}")
+        raise InputError(f"--max-time must be positive, got {args.max_time}")
     ctrl = make_controller(args.controller, sc, args.policy, args.onnx, args.c_dir)
     x0 = initial_states(sc, args.range, args.runs, args.seed)
     res = simulate(ctrl, x0, sc, args.max_time, progress=not args.quiet and sys.stderr.isatty(),
@@ -86,6 +48,35 @@ def cmd_mc(args: argparse.Namespace) -> dict:
     return summary
 
 
+def cmd_optimal(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from rpod.config import load_scenario
+    from rpod.errors import InputError
+    from rpod.fileio import atomic_output
+    from rpod.optimal import solve, summarize_solution
+    from rpod.paper import NOMINAL_COMPARISON
+
+    if args.case != "nominal":
+        raise InputError(f"unknown case '{args.case}' (the paper's comparison is on 'nominal')")
+    sc = load_scenario(args.config)
+    res = solve(sc, args.objective, args.tf, max_iter=args.max_iter, progress=not args.quiet)
+    out = summarize_solution(res, sc)
+    out.update({"objective_kind": args.objective, "case": args.case, "tf_s": args.tf})
+    paper = NOMINAL_COMPARISON["optimal_reward" if args.objective == "reward" else "optimal_effort"]
+    print(f"optimal control, nominal case, objective '{args.objective}', tf = {args.tf:g} s: "
+          f"{'converged' if res.success else 'NOT converged (' + res.message + ')'} after {res.iterations} "
+          f"iterations, {res.wall_time_s:.0f} s; docks at tf: {out['docked_at_tf']}")
+    print("| | ours | paper (GPOPS-II) |\n|---|---|---|")
+    for key in ("thrust_Ns", "torque_Nms", "final_vx_m_s", "final_att_err_deg"):
+        print(f"| {key} | {out[key]:.4g} | {paper[key]:.4g} |")
+    if args.save:
+        with atomic_output(args.save, suffix=".npz") as tmp:
+            np.savez_compressed(tmp, states=res.states, actions=res.actions)
+    return out
+
+
+# ---------------------------------------------------------------------------- train
 def cmd_train(args: argparse.Namespace) -> dict:
     from rpod.train.run import run_training
 
@@ -106,6 +97,72 @@ def cmd_ship(args: argparse.Namespace) -> dict:
     return info
 
 
+# ---------------------------------------------------------------------------- export
+def cmd_export(args: argparse.Namespace) -> dict:
+    from rpod.export.onnx_export import export_policy
+
+    res = export_policy(args.policy, args.out)
+    err = max(e / t for e, t in zip(res["max_abs_err"], res["tolerance"]))
+    print(f"wrote {res['onnx']} (opset {res['opset']}, ops {', '.join(res['ops'])}); ONNX Runtime == Torch on "
+          f"{res['verified_states']} states, worst error {err:.2g} of tolerance")
+    return res
+
+
+def cmd_codegen(args: argparse.Namespace) -> dict:
+    from rpod.export.codegen import generate
+
+    manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision)
+    print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}), Makefile, manifest.json")
+    return manifest
+
+
+# ---------------------------------------------------------------------------- sil
+def _print_sil(result: dict, command: str) -> None:
+    from rpod.sil.run import summary_lines
+
+    print("\n".join(summary_lines(result)))
+    if not result["pass"]:
+        print(f"rpod {command}: failed checks: {'; '.join(result['failed'])}", file=sys.stderr)
+
+
+def cmd_sil(args: argparse.Namespace) -> dict:
+    from rpod.sil.run import run_sil
+
+    res = run_sil(args.policy, args.c_dir, onnx=args.onnx, runs=args.runs, samples=args.samples, seed=args.seed,
+                  out_dir=args.out, latency_calls=args.latency_calls,
+                  log=None if args.quiet else (lambda s: print(s, flush=True)))
+    _print_sil(res, "sil")
+    if args.out:
+        print(f"report: {args.out}/report.md")
+    return res
+
+
+def cmd_pipeline(args: argparse.Namespace) -> dict:
+    from pathlib import Path
+
+    from rpod.sil.pipeline import run_pipeline
+
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    result, sil = run_pipeline(args.policy, args.out, runs=args.runs, samples=args.samples,
+                               latency_calls=args.latency_calls, seed=args.seed, log=say)
+    say("")
+    _print_sil(sil, "pipeline")
+    say(f"wrote {result['out']}/: policy.onnx, c/, sil.json, report.md, "
+        f"{', '.join(Path(f).name for f in result['files']['figures'])}, pipeline.json ({result['seconds']:.0f} s)")
+    return result
+
+
+def cmd_report(args: argparse.Namespace) -> dict:
+    from rpod.sil.paper_report import build_report
+
+    res = build_report(args.policy, args.out, runs=args.runs, seed=args.seed, optimal_dir=args.optimal_dir)
+    mc = res["monte_carlo"]["policy"]
+    print(f"wrote {res['report']} (+ figures): policy docked {mc['docked']}/{mc['runs']} of the testing range, "
+          f"mean time {mc['time_s']['mean']:.1f} s")
+    return res
+
+
+# ---------------------------------------------------------------------------- parser
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="PATH", help="write the machine-readable result here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -149,34 +206,79 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_mc)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub, _add_common)
+    p = sub.add_parser("export", help="policy file -> verified ONNX model (scaling inside the graph)")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY))
+    p.add_argument("--out", required=True, help="ONNX file to write")
+    _add_common(p)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("codegen", help="ONNX MLP -> dependency-free C99 controller directory")
+    p.add_argument("onnx", help="ONNX model (feed-forward MLP)")
+    p.add_argument("--out", required=True, help="directory to write (replaced atomically)")
+    p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
+    p.add_argument("--precision", choices=("float", "double"), default="float")
+    _add_common(p)
+    p.set_defaults(func=cmd_codegen)
+
+    p = sub.add_parser("sil", help="software in the loop: generated C vs Torch vs ONNX Runtime, closed loop, latency")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (the Torch reference)")
+    p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output)")
+    p.add_argument("--onnx", help="ONNX model to compare with (default: exported from --policy to a temp file)")
+    p.add_argument("--runs", type=int, default=200, help="closed-loop runs from the testing range (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
+    p.add_argument("--out", help="write report.md, sil.json and the figures here")
+    _add_common(p)
+    p.set_defaults(func=cmd_sil)
+
+    p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
+    p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
+    p.add_argument("--runs", type=int, default=200, help="closed-loop runs (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
+    p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    _add_common(p)
+    p.set_defaults(func=cmd_pipeline)
+
+    p = sub.add_parser("report", help="the paper's results section regenerated: tables beside the paper's, figures")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY))
+    p.add_argument("--out", default="build/report", help="output folder (default: %(default)s)")
+    p.add_argument("--runs", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--optimal-dir", default="build/optimal",
+                   help="folder with `rpod optimal --json` results reward.json / effort.json (default: %(default)s)")
+    _add_common(p)
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("optimal", help="fixed-final-time optimal control on the nominal case (the paper's "
+                                       "GPOPS-II comparison), by single shooting with SLSQP")
+    p.add_argument("--case", default="nominal")
+    p.add_argument("--objective", choices=("reward", "effort"), default="reward",
+                   help="reward: the RL shaping terms; effort: sum |u| dt (default: %(default)s)")
+    p.add_argument("--tf", type=float, default=105.0, help="final time in s (default: %(default)s)")
+    p.add_argument("--max-iter", type=int, default=200)
+    p.add_argument("--save", metavar="TRAJ.npz", help="save states and actions")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG))
+    _add_common(p)
+    p.set_defaults(func=cmd_optimal)
     return ap
 
 
-# Later stages add their subcommands here (export, codegen, sil, optimal, report, pipeline).
-_EXTRA_COMMANDS: list[Callable] = []
-
-
-def _register_stage_commands() -> None:
-    from rpod import commands
-
-    for register in commands.REGISTER:  # idempotent: main() may run more than once in a process
-        if register not in _EXTRA_COMMANDS:
-            _EXTRA_COMMANDS.append(register)
-
-
+# ---------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
-    _register_stage_commands()
-    ap = build_parser()
-    args = ap.parse_args(argv)
+    from rpod.errors import RpodError
+
+    args = build_parser().parse_args(argv)
     try:
         result = args.func(args)
-    except (CommandError, ConfigError, FileNotFoundError, ValueError) as exc:
-        status = getattr(exc, "status", 1)
-        msg = str(exc) if not isinstance(exc, FileNotFoundError) else f"{exc.filename}: no such file"
-        print(f"rpod {args.command}: error: {msg}", file=sys.stderr)
-        return status
+    except RpodError as exc:
+        print(f"rpod {args.command}: error: {exc}", file=sys.stderr)
+        return exc.status
+    except FileNotFoundError as exc:
+        print(f"rpod {args.command}: error: {exc.filename}: no such file", file=sys.stderr)
+        return 1
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
         return 0
@@ -184,15 +286,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rpod {args.command}: interrupted", file=sys.stderr)
         return 130
     if args.json:
+        from rpod.fileio import write_json
+
         write_json(args.json, result)
     if isinstance(result, dict) and result.get("pass") is False:
         return 1
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    # `python -m rpod.cli`: run the imported module's main so that its error classes are the ones the
-    # stage modules raise (this file executing as __main__ is a second copy of the module)
-    from rpod.cli import main as _main
-
-    sys.exit(_main())

@@ -18,14 +18,14 @@ from typing import Any
 
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "apollo.toml"
+from rpod.errors import RpodError
+from rpod.paths import DEFAULT_CONFIG, REPO_ROOT  # noqa: F401  (REPO_ROOT re-exported: rpod.config is where callers look)
 
 # Sections that describe how a controller is made, not the scenario itself: they are not hashed.
 _NON_SCENARIO_SECTIONS = ("train", "baseline")
 
 
-class ConfigError(ValueError):
+class ConfigError(RpodError):
     """A scenario file is missing a key, has a wrong type or a physically impossible value."""
 
 
@@ -322,6 +322,8 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         text = p.read_text()
     except OSError as exc:
         raise ConfigError(f"cannot read scenario file {p}: {exc.strerror}") from exc
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not a text file (a scenario is UTF-8 TOML)") from None
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -18,3 +18,8 @@ class RpodError(Exception):
         super().__init__(message)
         if status is not None:
             self.status = status
+
+
+class InputError(RpodError):
+    """An argument or option a function cannot use: a count out of range, an unknown name, a missing
+    option, a model the runtime cannot load."""

@@ -4,10 +4,11 @@ half a file and a failure leaves nothing behind."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 
 def _umask() -> int:
@@ -40,3 +41,8 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_output(path) as tmp:
         tmp.write_text(text)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """`obj` as indented JSON with sorted keys and a final newline (the format of every `--json` result)."""
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")

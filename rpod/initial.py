@@ -11,6 +11,7 @@ import itertools
 import numpy as np
 
 from rpod.config import Scenario
+from rpod.errors import InputError
 from rpod.plant import normalize_quat
 from rpod.rotations import quat_from_euler321
 
@@ -29,7 +30,7 @@ def nominal_state(sc: Scenario) -> np.ndarray:
 def sample_range(sc: Scenario, name: str, n: int, rng: np.random.Generator) -> np.ndarray:
     """n states drawn uniformly from the named range ('test' or 'train')."""
     if name not in sc.ranges:
-        raise ValueError(f"unknown range '{name}' (have: {', '.join(sc.ranges)})")
+        raise InputError(f"unknown range '{name}' (have: {', '.join(sc.ranges)})")
     h = sc.ranges[name]
 
     def u(center: np.ndarray, half: float) -> np.ndarray:
@@ -58,7 +59,7 @@ def initial_states(sc: Scenario, range_name: str, n: int, seed: int) -> np.ndarr
     """Initial states (n, 13) for a Monte Carlo: 'nominal' repeats the nominal state, 'edge' gives the 128
     edge cases (n <= 128 takes the first n), 'test'/'train' sample with numpy's PCG64 seeded by `seed`."""
     if n <= 0:
-        raise ValueError(f"number of runs must be positive, got {n}")
+        raise InputError(f"number of runs must be positive, got {n}")
     if range_name == "nominal":
         return np.repeat(nominal_state(sc)[None], n, axis=0)
     if range_name == "edge":
@@ -66,4 +67,4 @@ def initial_states(sc: Scenario, range_name: str, n: int, seed: int) -> np.ndarr
         return e[: min(n, len(e))]
     if range_name in ("test", "train"):
         return sample_range(sc, range_name, n, np.random.default_rng(seed))
-    raise ValueError(f"unknown range '{range_name}' (choose from {', '.join(RANGES)})")
+    raise InputError(f"unknown range '{range_name}' (choose from {', '.join(RANGES)})")

@@ -22,6 +22,7 @@ import scipy.optimize
 import torch
 
 from rpod.config import Scenario
+from rpod.errors import InputError
 from rpod.initial import nominal_state
 from rpod.plant import collided, docked, port_state, step
 from rpod.reward import reward_terms
@@ -73,10 +74,10 @@ def solve(sc: Scenario, objective: str = "reward", tf: float = 105.0, x0: np.nda
           max_iter: int = 300, w_init: np.ndarray | None = None, progress: bool = False) -> OptimalResult:
     """Fixed-final-time optimal control from x0 (default: the nominal case), docking gates at tf."""
     if objective not in ("reward", "effort"):
-        raise ValueError(f"objective must be 'reward' or 'effort', got {objective!r}")
+        raise InputError(f"objective must be 'reward' or 'effort', got {objective!r}")
     n = int(round(tf / sc.dt))
     if n <= 0:
-        raise ValueError(f"--tf must be at least one step ({sc.dt} s), got {tf}")
+        raise InputError(f"--tf must be at least one step ({sc.dt} s), got {tf}")
     x0_np = nominal_state(sc) if x0 is None else np.asarray(x0, dtype=np.float64)
     x0_t = torch.as_tensor(x0_np, dtype=torch.float64)[None]
     limit = torch.as_tensor(np.array(sc.action_limit), dtype=torch.float64)

@@ -40,6 +40,7 @@ from typing import Any
 import cffi
 
 from rpod.config import REPO_ROOT
+from rpod.errors import RpodError
 
 FLIGHT_FLAGS: tuple[str, ...] = ("-O2", "-std=c99", "-ffp-contract=off")
 DEFAULT_BUILD_ROOT = REPO_ROOT / "build" / "cffi"
@@ -48,10 +49,8 @@ _CTYPES = {"float": "float", "double": "double"}
 _MAIN_RE = re.compile(r"^\s*int\s+main\s*\(", re.MULTILINE)
 
 
-class CBuildError(ValueError):
-    """The generated directory is unusable, no C compiler was found, or the code does not compile.
-
-    A ValueError: bad input to the harness, reported by the CLI as one line and a non-zero exit."""
+class CBuildError(RpodError):
+    """The generated directory is unusable, no C compiler was found, or the code does not compile."""
 
 
 @dataclass(frozen=True)
@@ -190,6 +189,24 @@ def _check_flags(flags: tuple[str, ...]) -> None:
     if bad:
         raise CBuildError(f"refusing flags {bad}: flight code is built without fast-math (IEEE semantics are "
                           f"relied on for NaN checks and saturation)")
+
+
+def strict_compile(c_dir: str | os.PathLike) -> dict:
+    """`make` the generated library with its own strict flags (-Werror ...) in a scratch copy of c_dir.
+
+    Returns {"make": "ok", "compiler": [...], "warnings": [...]}, or {"skipped": "make not found"}."""
+    cc = find_compiler()
+    make = shutil.which("make")
+    if make is None:
+        return {"skipped": "make not found"}
+    with tempfile.TemporaryDirectory(prefix="rpod-make-") as tmp:
+        work = Path(tmp) / "c"
+        shutil.copytree(c_dir, work)
+        r = subprocess.run([make, "-C", str(work), f"CC={' '.join(cc)}"], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise CBuildError(f"`make` of {c_dir} with its strict flags failed:\n{(r.stderr or r.stdout).strip()}")
+        warnings = [ln for ln in (r.stderr or "").splitlines() if "warning" in ln]
+    return {"make": "ok", "compiler": cc, "warnings": warnings}
 
 
 # ------------------------------------------------------------------------------------------ cffi

@@ -8,20 +8,25 @@ in I, (n, 6) float64 (or (6,)):
 * `OnnxController(policy.onnx)` - ONNX Runtime, CPU, batched;
 * `CController(c_dir)` - the generated C, built with cffi (rpod.sil.cbuild), batched in C through
   `step_batch`; `last_status` holds the status code of every state of the last call.
+
+`make_controller(kind, ...)` picks one of them, or the LQR baseline, by name (`rpod mc --controller`).
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
+from rpod.errors import InputError
+from rpod.paths import DEFAULT_POLICY
 from rpod.sil.cbuild import FLIGHT_FLAGS, BuiltModule, build
 from rpod.train.policy import TorchPolicyController
 
-__all__ = ["TorchPolicyController", "TorchController", "OnnxController", "CController"]
+__all__ = ["TorchPolicyController", "TorchController", "OnnxController", "CController", "make_controller"]
 
 
 def _as_batch(x: np.ndarray, n_in: int) -> tuple[np.ndarray, bool]:
@@ -59,10 +64,10 @@ class OnnxController:
         try:
             self.session = ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # ORT raises its own exception types for unreadable models
-            raise ValueError(f"{p}: ONNX Runtime cannot load it ({type(exc).__name__}: {exc})") from None
+            raise InputError(f"{p}: ONNX Runtime cannot load it ({type(exc).__name__}: {exc})") from None
         inp = self.session.get_inputs()
         if len(inp) != 1:
-            raise ValueError(f"{p}: expected one input, the model has {len(inp)}")
+            raise InputError(f"{p}: expected one input, the model has {len(inp)}")
         self.input_name = inp[0].name
         self.output_name = self.session.get_outputs()[0].name
         self.n_in = int(inp[0].shape[-1])
@@ -112,3 +117,24 @@ class CController:
 
     def status_name(self, code: int) -> str:
         return self.info.status_names.get(int(code), str(int(code)))
+
+
+def make_controller(kind: str, scenario: Any, policy: str | os.PathLike | None = None,
+                    onnx: str | os.PathLike | None = None, c_dir: str | os.PathLike | None = None) -> Callable:
+    """The controller named `kind` ("baseline", "torch", "onnx" or "c"): states (n, 13) -> [F, L] (n, 6) in
+    N and N*m. torch flies `policy` (default: the shipped one) on `scenario`; onnx needs `onnx`, c `c_dir`."""
+    if kind == "baseline":
+        from rpod.baseline import BaselineController
+
+        return BaselineController(scenario)
+    if kind == "torch":
+        return TorchPolicyController(policy or DEFAULT_POLICY, scenario)
+    if kind == "onnx":
+        if not onnx:
+            raise InputError("--controller onnx needs --onnx FILE")
+        return OnnxController(onnx)
+    if kind == "c":
+        if not c_dir:
+            raise InputError("--controller c needs --c-dir DIR (a directory written by `rpod codegen`)")
+        return CController(c_dir)
+    raise InputError(f"unknown controller '{kind}'")

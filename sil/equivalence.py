@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rpod.config import Scenario
+from rpod.errors import InputError
 from rpod.initial import initial_states
 from rpod.montecarlo import MCResult, simulate
 
@@ -59,7 +60,7 @@ def open_loop_states(sc: Scenario, reference, n: int = 10000, seed: int = 2026,
                      envelope: dict | None = None, visited_runs: int = 24) -> dict[str, np.ndarray]:
     """Named groups of states, n in all: test, train, closed_loop, outside, q_negated."""
     if n < 10:
-        raise ValueError(f"need at least 10 open-loop samples, got {n}")
+        raise InputError(f"need at least 10 open-loop samples, got {n}")
     rng = np.random.default_rng(seed)
     n_test, n_train, n_vis, n_out = int(0.25 * n), int(0.2 * n), int(0.25 * n), int(0.2 * n)
     n_neg = n - n_test - n_train - n_vis - n_out
@@ -183,7 +184,7 @@ def state_deviation(a: MCResult, b: MCResult) -> dict:
 def closed_loop(torch_ctrl, c_ctrl, sc: Scenario, runs: int = 200, seed: int = 2026,
                 range_name: str = "test", max_time_s: float | None = None) -> tuple[dict, ClosedLoopRuns]:
     if runs <= 0:
-        raise ValueError(f"closed-loop runs must be positive, got {runs}")
+        raise InputError(f"closed-loop runs must be positive, got {runs}")
     t = sc.test_episode_s if max_time_s is None else max_time_s
     x0 = initial_states(sc, range_name, runs, seed)
     res_t = simulate(torch_ctrl, x0, sc, t)

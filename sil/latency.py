@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rpod.errors import InputError
 from rpod.sil.cbuild import FLIGHT_FLAGS, CBuildError, find_compiler, _compiler_id
 
 BUDGET_NS = 1_000_000  # 1 ms per call
@@ -171,7 +172,7 @@ def native_bench(c_dir: str | os.PathLike, calls: int = 100000, flags: tuple[str
 def measure(c_ctrl, onnx_ctrl, torch_ctrl, inputs: np.ndarray, calls: int = 100000) -> tuple[dict, dict]:
     """Latency stats (ns) of all four paths, and the per-call samples of the three timed from Python."""
     if calls <= 0:
-        raise ValueError(f"latency calls must be positive, got {calls}")
+        raise InputError(f"latency calls must be positive, got {calls}")
     rng = np.random.default_rng(11)
     x = np.asarray(inputs, dtype=np.float64)
     x = x[rng.integers(0, len(x), size=calls)]  # inputs vary call to call, drawn before timing

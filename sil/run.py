@@ -23,6 +23,8 @@ from typing import Callable
 
 import numpy as np
 
+from rpod.errors import InputError
+from rpod.fileio import write_json
 from rpod.sil.controllers import CController, OnnxController, TorchController
 from rpod.sil.equivalence import closed_loop, open_loop, open_loop_states
 from rpod.sil.latency import BUDGET_NS, machine_info, measure
@@ -43,7 +45,7 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
     """Open loop, closed loop and latency of the C controller in c_dir against the policy file."""
     say = log or (lambda s: None)
     if runs <= 0 or samples <= 0 or latency_calls <= 0:
-        raise ValueError(f"runs, samples and latency calls must be positive (got {runs}, {samples}, {latency_calls})")
+        raise InputError(f"runs, samples and latency calls must be positive (got {runs}, {samples}, {latency_calls})")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     torch_ctrl = TorchController(policy)
@@ -132,7 +134,6 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
         "timings_s": timings,
     }
     if out_dir is not None:
-        from rpod.cli import write_json
         from rpod.sil.report import write_report
 
         t = time.perf_counter()

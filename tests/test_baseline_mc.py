@@ -41,7 +41,7 @@ def test_edge_cases(sc):
 
 def test_baseline_docks_the_testing_range_and_replays(sc, tmp_path):
     out_json, out_npz = tmp_path / "out.json", tmp_path / "out.npz"
-    cmd = [sys.executable, "-m", "rpod.cli", "mc", "--controller", "baseline", "--range", "test", "--runs", "100",
+    cmd = [sys.executable, "-m", "rpod", "mc", "--controller", "baseline", "--range", "test", "--runs", "100",
            "--seed", "11", "--json", str(out_json), "--save", str(out_npz), "--quiet"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr

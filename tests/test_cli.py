@@ -11,7 +11,7 @@ from rpod.config import DEFAULT_CONFIG
 
 
 def rpod(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "rpod.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "rpod", *map(str, args)], capture_output=True, text=True,
                           timeout=600, cwd=cwd)
 
 
@@ -71,3 +71,65 @@ def test_help_lists_every_command():
     r = rpod("--help")
     for cmd in ("train", "ship", "mc", "export", "codegen", "sil", "pipeline", "optimal", "report"):
         assert re.search(rf"^\s+{cmd}\s", r.stdout, flags=re.M), cmd
+
+
+def test_every_user_facing_error_derives_from_rpod_error():
+    from rpod.config import ConfigError
+    from rpod.errors import InputError, RpodError
+    from rpod.export.onnx_export import ExportError
+    from rpod.export.onnx_graph import CodegenError
+    from rpod.sil.cbuild import CBuildError
+    from rpod.train.checkpoint import CheckpointError
+
+    for cls in (ConfigError, CheckpointError, CBuildError, ExportError, CodegenError, InputError):
+        assert issubclass(cls, RpodError) and not issubclass(cls, ValueError), cls
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["mc", "--runs", "0"], "--runs must be positive, got 0"),
+    (["mc", "--controller", "onnx", "--onnx", "/nonexistent/p.onnx", "--runs", "1"],
+     "/nonexistent/p.onnx: no such file"),
+    (["optimal", "--tf", "0.01", "--quiet"], "--tf must be at least one step"),
+    (["optimal", "--case", "edge"], "unknown case 'edge'"),
+])
+def test_a_user_error_is_one_line_and_exit_1(argv, message, capsys):
+    from rpod.cli import main
+
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"rpod {argv[0]}: error: ") and message in err, err
+
+
+def test_a_binary_config_file_is_a_user_error(tmp_path, capsys):
+    from rpod.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe\x00binary")
+    assert main(["mc", "--config", str(bad), "--runs", "1"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a text file" in err, err
+
+
+def test_a_bug_is_not_swallowed(monkeypatch):
+    import rpod.cli
+
+    def broken(args):
+        raise ValueError("operands could not be broadcast together")  # what a numpy defect raises
+
+    monkeypatch.setattr(rpod.cli, "cmd_mc", broken)
+    with pytest.raises(ValueError, match="broadcast"):
+        rpod.cli.main(["mc", "--runs", "1"])
+
+
+def test_a_bug_in_a_stage_shows_its_traceback():
+    code = ("import sys, rpod.montecarlo\n"
+            "def broken(*a, **k):\n"
+            "    raise ValueError('shapes (3,) and (4,) not aligned')\n"
+            "rpod.montecarlo.summarize = broken\n"
+            "from rpod.cli import main\n"
+            "sys.exit(main(['mc', '--runs', '2', '--quiet']))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 1
+    assert "Traceback (most recent call last)" in r.stderr and "in cmd_mc" in r.stderr
+    assert r.stderr.rstrip().endswith("ValueError: shapes (3,) and (4,) not aligned")
+    assert "rpod mc: error" not in r.stderr

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 from rpod.config import Scenario
+from rpod.errors import RpodError
 from rpod.fileio import atomic_output
 
 FORMAT = "rpod-policy"
@@ -24,7 +25,7 @@ _REQUIRED = ("format", "format_version", "actor", "normalizer", "action_limit", 
              "policy_hidden", "scenario", "meta")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(RpodError):
     """A file is not an rpod checkpoint, is corrupt, or belongs to another scenario."""
 
 

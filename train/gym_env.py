@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from rpod.config import Scenario, load_scenario
+from rpod.errors import InputError
 from rpod.initial import initial_states, sample_range
 from rpod.plant import collided, docked, step
 from rpod.reward import reward_terms, split_rewards
@@ -27,7 +28,7 @@ class ApolloDockingEnv(gym.Env):
         super().__init__()
         self.sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         if range_name not in ("train", "test", "nominal"):
-            raise ValueError(f"range_name must be train, test or nominal, got {range_name!r}")
+            raise InputError(f"range_name must be train, test or nominal, got {range_name!r}")
         self.range_name = range_name
         self.max_steps = int(round((max_episode_s or self.sc.train_episode_s) / self.sc.dt))
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)

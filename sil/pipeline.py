@@ -1,0 +1,78 @@
+"""run_pipeline: the main job on one policy file, export -> codegen -> compile -> SIL -> benchmark -> report.
+
+Writes into OUT/apollo/: policy.onnx, c/ (the generated controller), sil.json, report.md, the figures and
+pipeline.json (the returned result: per-stage facts and timings, the SIL numbers, the files written).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+from rpod.errors import InputError
+from rpod.export.codegen import generate
+from rpod.export.onnx_export import export_policy
+from rpod.fileio import write_json
+from rpod.paths import DEFAULT_POLICY
+from rpod.sil.cbuild import build, strict_compile
+from rpod.sil.run import run_sil
+
+
+def run_pipeline(policy: str | os.PathLike, out_root: str | os.PathLike, runs: int = 200, samples: int = 10000,
+                 latency_calls: int = 100000, seed: int = 2026,
+                 log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
+    """Run every stage on `policy` into `out_root`/apollo/; write pipeline.json and return its content with
+    the full run_sil result (which also holds the per-section details that pipeline.json leaves out).
+
+    `log` receives one line per stage (and the SIL's progress lines, indented); None: silent."""
+    say = log or (lambda s: None)
+    policy = Path(policy)
+    if not policy.is_file():
+        hint = ("the shipped policy is not there yet: train one (`make train`) and ship it as "
+                "models/apollo/policy.pt, or pass --policy FILE") if policy == DEFAULT_POLICY else "no such file"
+        raise InputError(f"{policy}: {hint}")
+    out = Path(out_root) / "apollo"
+    out.mkdir(parents=True, exist_ok=True)
+    onnx_path, c_dir = out / "policy.onnx", out / "c"
+    stages: dict[str, dict] = {}
+    t_all = time.perf_counter()
+
+    t = time.perf_counter()
+    say(f"[1/5] export   {policy} -> {onnx_path}")
+    exp = export_policy(policy, onnx_path)
+    stages["export"] = {"onnx": str(onnx_path), "verified_states": exp["verified_states"],
+                        "ops": exp["ops"], "seconds": time.perf_counter() - t}
+
+    t = time.perf_counter()
+    say(f"[2/5] codegen  {onnx_path} -> {c_dir}")
+    man = generate(onnx_path, c_dir, prefix="rpod_policy", precision="float")
+    stages["codegen"] = {"c_dir": str(c_dir), "layers": man.get("layers"), "seconds": time.perf_counter() - t}
+
+    t = time.perf_counter()
+    say("[3/5] compile  strict `make` of the library, cffi extension for the SIL")
+    strict = strict_compile(c_dir)
+    built = build(c_dir)
+    stages["compile"] = {**strict, "cffi_module": str(built.path), "cached": built.cached,
+                         "flags": list(built.flags), "seconds": time.perf_counter() - t}
+
+    t = time.perf_counter()
+    say(f"[4/5] SIL      open loop ({samples} states), closed loop ({runs} runs, testing range); "
+        f"[5/5] latency benchmark ({latency_calls} calls per path)")
+    sil = run_sil(policy, c_dir, onnx=onnx_path, runs=runs, samples=samples, seed=seed,
+                  out_dir=out, latency_calls=latency_calls, log=lambda s: say(f"         {s}"))
+    stages["sil"] = {"json": str(out / "sil.json"), "report": str(out / "report.md"),
+                     "seconds": time.perf_counter() - t}
+
+    result = {
+        "policy": str(policy), "out": str(out), "pass": sil["pass"], "failed": sil["failed"],
+        "stages": stages, "seconds": time.perf_counter() - t_all,
+        "open_loop": sil["open_loop"], "closed_loop": sil["closed_loop"], "latency_ns": sil["latency_ns"],
+        "budget_ns": sil["budget_ns"], "machine": sil["machine"],
+        "files": {"onnx": str(onnx_path), "c_dir": str(c_dir), "sil_json": str(out / "sil.json"),
+                  "report": str(out / "report.md"),
+                  "figures": [str(out / f) for k, f in sil.get("files", {}).items() if f.endswith(".png")]},
+    }
+    write_json(out / "pipeline.json", result)
+    return result, sil
