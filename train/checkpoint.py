@@ -3,7 +3,8 @@
 A *policy* file (`policy.pt`) holds the actor weights, the frozen normaliser statistics, the action scale
 and limits, the scenario (name, hash, the whole TOML table) and training metadata. A *training
 checkpoint* (`checkpoint.pt`) is a policy file plus everything `--resume` needs to continue exactly.
-Files are written atomically (temp file, then rename) and loaded with `weights_only=True`.
+Files are written atomically (temp file, then rename) and loaded with `weights_only=True`. The writer
+(`policy_payload`) and the reader (`load_file`, `load_policy`) of the format live here, side by side.
 """
 
 from __future__ import annotations
@@ -27,6 +28,31 @@ _REQUIRED = ("format", "format_version", "actor", "normalizer", "action_limit", 
 
 class CheckpointError(RpodError):
     """A file is not an rpod checkpoint, is corrupt, or belongs to another scenario."""
+
+
+def policy_payload(actor_state: dict, normalizer_state: dict, action_limit: Any, obs_dim: int, act_dim: int,
+                   policy_hidden: list[int], scenario: Scenario | None, meta: dict) -> dict:
+    """The content of a policy file, as `load_file` and `load_policy` read it back.
+
+    actor_state: the Actor's state dict (copied here); normalizer_state: RunningNormalizer.state_dict();
+    action_limit: the actuator limits the unit actions are scaled by (N, N*m); obs_dim, act_dim and
+    policy_hidden: the Actor's architecture; scenario: what the policy was trained on (None: a custom env
+    with no scenario); meta: training metadata (env steps, seed, ...).
+    A training checkpoint is this dict plus a "train_state" entry.
+    """
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "actor": {k: v.detach().clone() for k, v in actor_state.items()},
+        "normalizer": normalizer_state,
+        "action_limit": torch.tensor(action_limit, dtype=torch.float64),
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "policy_hidden": list(policy_hidden),
+        "scenario": ({"name": scenario.name, "hash": scenario.hash, "table": scenario.table}
+                     if scenario is not None else {"name": "custom", "hash": "none", "table": {}}),
+        "meta": meta,
+    }
 
 
 def atomic_save(obj: Any, path: str | Path) -> None:

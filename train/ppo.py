@@ -40,7 +40,7 @@ from rpod.config import Scenario
 from rpod.fileio import write_text_atomic
 from rpod.plant import collided, docked, step
 from rpod.reward import TERMS, reward_terms, split_rewards
-from rpod.train.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, atomic_save, load_file
+from rpod.train.checkpoint import CheckpointError, atomic_save, load_file, policy_payload
 from rpod.train.config import TrainConfig
 from rpod.train.networks import Actor, Critic
 from rpod.train.normalizer import RunningNormalizer
@@ -260,29 +260,20 @@ class PPOTrainer:
 
     # ---------------------------------------------------------------- files
     def policy_payload(self, edge: dict | None = None) -> dict:
-        return {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "actor": {k: v.detach().clone() for k, v in self.actor.state_dict().items()},
-            "normalizer": self.obs_norm.state_dict(),
-            "action_limit": torch.tensor(self.action_limit, dtype=torch.float64),
-            "obs_dim": self.obs_dim,
-            "act_dim": self.act_dim,
-            "policy_hidden": list(self.cfg.policy_hidden),
-            "scenario": ({"name": self.sc.name, "hash": self.sc.hash, "table": self.sc.table}
-                         if self.sc is not None else {"name": "custom", "hash": "none", "table": {}}),
-            "meta": {
-                "env_steps": self.env_steps,
-                "updates": self.updates,
-                "wall_time_s": self.wall_time,
-                "seed": self.seed,
-                "train_config": self.cfg.to_dict(),
-                "edge_test": edge or {},
-                "git_commit": _git_commit(),
-                "torch": str(torch.__version__),
-                "machine": machine_description(),
-            },
+        """The policy file of the current actor (format: rpod.train.checkpoint.policy_payload)."""
+        meta = {
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_time_s": self.wall_time,
+            "seed": self.seed,
+            "train_config": self.cfg.to_dict(),
+            "edge_test": edge or {},
+            "git_commit": _git_commit(),
+            "torch": str(torch.__version__),
+            "machine": machine_description(),
         }
+        return policy_payload(self.actor.state_dict(), self.obs_norm.state_dict(), self.action_limit, self.obs_dim,
+                              self.act_dim, self.cfg.policy_hidden, self.sc, meta)
 
     def save_checkpoint(self) -> None:
         payload = self.policy_payload()
