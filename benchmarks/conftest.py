@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rpod.config import REPO_ROOT, load_scenario
+from rpod.config import DEFAULT_CONFIG, REPO_ROOT, load_scenario
 
 SHIPPED = REPO_ROOT / "models" / "apollo" / "policy.pt"
 RESULTS: dict[str, dict] = {}
@@ -22,7 +22,7 @@ TARGETS_NS = {"c_native": 2000.0, "c_native_x86_64_v3": 2000.0, "c_cffi": 3000.0
 
 @pytest.fixture(scope="session")
 def sc():
-    return load_scenario()
+    return load_scenario(DEFAULT_CONFIG)
 
 
 @pytest.fixture(scope="session")

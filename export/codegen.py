@@ -60,12 +60,9 @@ _STATUS = (
 
 
 def _generator_version() -> str:
-    try:
-        from rpod import __version__  # type: ignore[attr-defined]
+    from rpod import __version__
 
-        return str(__version__)
-    except Exception:
-        return "0.1.0"
+    return __version__
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,15 +10,11 @@ import weakref
 from typing import Any
 
 import numpy as np
-
-try:  # torch is a hard dependency of rpod, but keep the core importable without it
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None  # type: ignore[assignment]
+import torch
 
 
 def is_torch(x: Any) -> bool:
-    return torch is not None and isinstance(x, torch.Tensor)
+    return isinstance(x, torch.Tensor)
 
 
 _CONST_CACHE: dict = {}

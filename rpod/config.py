@@ -315,9 +315,9 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
     )
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Load and validate a scenario TOML file (default: configs/apollo.toml)."""
-    p = Path(path) if path is not None else DEFAULT_CONFIG
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario TOML file (the paper's: DEFAULT_CONFIG, configs/apollo.toml)."""
+    p = Path(path)
     try:
         text = p.read_text()
     except OSError as exc:

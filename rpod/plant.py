@@ -16,35 +16,23 @@ tensors (training); one definition of the equations serves both.
 
 from __future__ import annotations
 
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from rpod import backend as B
-from rpod.config import Scenario, load_scenario
+from rpod.config import Scenario
 from rpod.rotations import cross, euler321, quat_rotate, quat_rotate_inv
 
-STATE_DIM = 13
-ACTION_DIM = 6
 STATE_NAMES = ("r_x", "r_y", "r_z", "v_x", "v_y", "v_z", "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z")
 STATE_UNITS = ("m", "m", "m", "m/s", "m/s", "m/s", "1", "1", "1", "1", "rad/s", "rad/s", "rad/s")
 ACTION_NAMES = ("F_x", "F_y", "F_z", "L_x", "L_y", "L_z")
 ACTION_UNITS = ("N", "N", "N", "N*m", "N*m", "N*m")
 
 
-@lru_cache(maxsize=1)
-def default_scenario() -> Scenario:
-    return load_scenario()
-
-
-def _sc(scenario: Scenario | None) -> Scenario:
-    return scenario if scenario is not None else default_scenario()
-
-
-def saturate(u: Any, scenario: Scenario | None = None) -> Any:
+def saturate(u: Any, scenario: Scenario) -> Any:
     """Clip each force/torque component to its actuator limit (I frame)."""
-    lim = _sc(scenario).action_limit
+    lim = scenario.action_limit
     return B.clip(u, -lim, lim)
 
 
@@ -72,12 +60,11 @@ def normalize_quat(x: Any, scenario: Scenario) -> Any:
     return B.concat([x[..., 0:6], q, x[..., 10:13]])
 
 
-def step(x: Any, u: Any, dt: float | None = None, scenario: Scenario | None = None) -> Any:
+def step(x: Any, u: Any, dt: float, scenario: Scenario) -> Any:
     """One zero-order-hold step: saturate u, integrate dt seconds (RK4), renormalise q."""
-    sc = _sc(scenario)
-    dt = sc.dt if dt is None else float(dt)
+    sc = scenario
     u_sat = saturate(u, sc)
-    h = dt / sc.substeps
+    h = float(dt) / sc.substeps
     for _ in range(sc.substeps):
         k1 = derivative(x, u_sat, sc)
         k2 = derivative(x + (0.5 * h) * k1, u_sat, sc)
@@ -91,17 +78,15 @@ def _port_body(x: Any, sc: Scenario) -> Any:
     return B.const(x, np.broadcast_to(sc.port_body, x[..., 0:3].shape))
 
 
-def port_position_inertial(x: Any, scenario: Scenario | None = None) -> Any:
+def port_position_inertial(x: Any, scenario: Scenario) -> Any:
     """Chaser docking-port position in I (m): r + R r_c."""
-    sc = _sc(scenario)
-    return x[..., 0:3] + quat_rotate(x[..., 6:10], _port_body(x, sc))
+    return x[..., 0:3] + quat_rotate(x[..., 6:10], _port_body(x, scenario))
 
 
-def port_state(x: Any, scenario: Scenario | None = None) -> tuple[Any, Any]:
+def port_state(x: Any, scenario: Scenario) -> tuple[Any, Any]:
     """Chaser port relative to the target port, in I: r_p = r + R r_c - r_t, v_p = v + R (w x r_c)."""
-    sc = _sc(scenario)
-    r_p = port_position_inertial(x, sc) - B.const(x, sc.port_target)
-    v_p = x[..., 3:6] + quat_rotate(x[..., 6:10], cross(x[..., 10:13], _port_body(x, sc)))
+    r_p = port_position_inertial(x, scenario) - B.const(x, scenario.port_target)
+    v_p = x[..., 3:6] + quat_rotate(x[..., 6:10], cross(x[..., 10:13], _port_body(x, scenario)))
     return r_p, v_p
 
 
@@ -109,9 +94,9 @@ def _wrap_deg(a: Any) -> Any:
     return (a + 180.0) % 360.0 - 180.0
 
 
-def gate_margins(x: Any, scenario: Scenario | None = None) -> dict[str, Any]:
+def gate_margins(x: Any, scenario: Scenario) -> dict[str, Any]:
     """Each docking gate as (value - limit) <= 0 when satisfied, for diagnostics and docked()."""
-    sc = _sc(scenario)
+    sc = scenario
     r_p, v_p = port_state(x, sc)
     phi, theta, psi = euler321(x[..., 6:10])
     target = sc.dock_euler_deg
@@ -129,19 +114,18 @@ def gate_margins(x: Any, scenario: Scenario | None = None) -> dict[str, Any]:
     }
 
 
-def docked(x: Any, scenario: Scenario | None = None) -> Any:
+def docked(x: Any, scenario: Scenario) -> Any:
     """True where every docking gate of the paper holds (port position, velocity, 3-2-1 attitude, rates)."""
     m = gate_margins(x, scenario)
     ok = (m["r_p"] <= 0) & (m["v_px"] <= 0) & (m["v_pyz"] <= 0) & (m["euler"] <= 0) & (m["omega"] <= 0)
     return ok
 
 
-def in_collision_box(p: Any, scenario: Scenario | None = None) -> Any:
+def in_collision_box(p: Any, scenario: Scenario) -> Any:
     """True where a point p (..., 3) in I is strictly inside the target's collision box."""
-    sc = _sc(scenario)
-    return B.all_((p > B.const(p, sc.box_lo)) & (p < B.const(p, sc.box_hi)), -1)
+    return B.all_((p > B.const(p, scenario.box_lo)) & (p < B.const(p, scenario.box_hi)), -1)
 
 
-def collided(x: Any, scenario: Scenario | None = None) -> Any:
+def collided(x: Any, scenario: Scenario) -> Any:
     """True where the chaser port point is strictly inside the target's collision box."""
     return in_collision_box(port_position_inertial(x, scenario), scenario)

@@ -102,47 +102,44 @@ class BuiltModule:
 
 # ------------------------------------------------------------------------------------------ inspect
 def inspect_dir(c_dir: str | os.PathLike) -> CInfo:
-    """Read prefix, precision and dimensions of a directory written by `rpod codegen`."""
+    """Read prefix, precision and dimensions of a directory written by `rpod codegen` (its manifest.json);
+    the header's <P>_N_IN / <P>_N_OUT macros must agree with the manifest."""
     d = Path(c_dir)
     if not d.is_dir():
         raise CBuildError(f"{d}: not a directory (expected the output of `rpod codegen`)")
-    manifest: dict = {}
     mpath = d / "manifest.json"
-    if mpath.is_file():
-        try:
-            manifest = json.loads(mpath.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CBuildError(f"{mpath}: unreadable manifest ({exc})") from None
-    opts = manifest.get("options", {})
-    prefix = opts.get("prefix") or manifest.get("prefix")
-    if not prefix:
-        heads = [h for h in sorted(d.glob("*.h")) if re.search(r"\b\w+_step\s*\(", h.read_text(errors="replace"))]
-        if len(heads) != 1:
-            raise CBuildError(f"{d}: no manifest.json with options.prefix, and no single header declaring "
-                              f"<prefix>_step (found {[h.name for h in heads]})")
-        prefix = heads[0].stem
+    if not mpath.is_file():
+        raise CBuildError(f"{d}: no manifest.json (expected the output of `rpod codegen`)")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CBuildError(f"{mpath}: unreadable manifest ({exc})") from None
+    opts = manifest.get("options") if isinstance(manifest, dict) else None
+    api = manifest.get("c_api") if isinstance(manifest, dict) else None
+    if not isinstance(opts, dict) or not isinstance(api, dict):
+        raise CBuildError(f"{mpath}: not a manifest written by `rpod codegen` (no options / c_api tables)")
+    prefix = opts.get("prefix")
+    if not isinstance(prefix, str) or not re.fullmatch(r"[A-Za-z_]\w*", prefix):
+        raise CBuildError(f"{mpath}: options.prefix must be a C identifier, got {prefix!r}")
+    precision = opts.get("precision")
+    if precision not in _CTYPES:
+        raise CBuildError(f"{d}: unknown precision {precision!r}")
     header = d / f"{prefix}.h"
     if not header.is_file():
         raise CBuildError(f"{d}: header {header.name} missing")
     htext = header.read_text(errors="replace")
-    precision = opts.get("precision") or manifest.get("precision")
-    if not precision:
-        m = re.search(rf"\b{prefix}_step\s*\(\s*const\s+(float|double)\b", htext)
-        precision = m.group(1) if m else "float"
-    if precision not in _CTYPES:
-        raise CBuildError(f"{d}: unknown precision {precision!r}")
     P = prefix.upper()
-    api = manifest.get("c_api", {})
     dims = {}
     for key, macro in (("n_in", f"{P}_N_IN"), ("n_out", f"{P}_N_OUT")):
         m = re.search(rf"#\s*define\s+{macro}\s+\(?\s*(\d+)", htext)
-        from_header = int(m.group(1)) if m else None
-        from_manifest = api.get(key, manifest.get(key))
-        if from_header is None and from_manifest is None:
-            raise CBuildError(f"{header}: no {macro} macro and no c_api.{key} in manifest.json")
-        if from_header is not None and from_manifest is not None and int(from_manifest) != from_header:
-            raise CBuildError(f"{d}: {macro} is {from_header} in the header but {from_manifest} in manifest.json")
-        dims[key] = int(from_header if from_header is not None else from_manifest)
+        from_manifest = api.get(key)
+        if not isinstance(from_manifest, int) or isinstance(from_manifest, bool) or from_manifest <= 0:
+            raise CBuildError(f"{mpath}: c_api.{key} must be a positive integer, got {from_manifest!r}")
+        if m is None:
+            raise CBuildError(f"{header}: no {macro} macro")
+        if int(m.group(1)) != from_manifest:
+            raise CBuildError(f"{d}: {macro} is {m.group(1)} in the header but {from_manifest} in manifest.json")
+        dims[key] = from_manifest
     sources = []
     for c in sorted(d.glob("*.c")):
         if _MAIN_RE.search(c.read_text(errors="replace")):

@@ -8,7 +8,6 @@ import importlib
 import json
 import shutil
 import subprocess
-import sys
 import types
 from pathlib import Path
 from typing import Callable
@@ -31,19 +30,8 @@ Q_SLOTS = slice(6, 10)
 
 
 def codegen_module() -> types.ModuleType:
-    """rpod.export.codegen; from a plain checkout (rpod not installed yet) the `export/` folder
-    is mapped onto rpod.export by hand, as the editable install's package-dir does."""
-    try:
-        return importlib.import_module("rpod.export.codegen")
-    except ModuleNotFoundError:
-        for name, folder in (("rpod", "rpod"), ("rpod.export", "export")):
-            mod = sys.modules.get(name)
-            if mod is None:
-                mod = sys.modules[name] = types.ModuleType(name)
-                mod.__path__ = []
-            if str(ROOT / folder) not in list(mod.__path__):
-                mod.__path__.append(str(ROOT / folder))
-        return importlib.import_module("rpod.export.codegen")
+    """rpod.export.codegen (the package is installed by `make setup`)."""
+    return importlib.import_module("rpod.export.codegen")
 
 
 def compilers() -> list[str]:

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from rpod.config import load_scenario
+from rpod.config import DEFAULT_CONFIG, load_scenario
 
 
 @pytest.fixture(scope="session")
 def sc():
-    return load_scenario()
+    return load_scenario(DEFAULT_CONFIG)
 
 
 @pytest.fixture

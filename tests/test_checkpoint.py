@@ -15,7 +15,7 @@ SMALL = dict(num_envs=16, rollout_steps=8, minibatches=2, epochs=1, policy_hidde
 
 @pytest.fixture(scope="module")
 def policy_file(tmp_path_factory):
-    sc = load_scenario()
+    sc = load_scenario(DEFAULT_CONFIG)
     cfg = train_config_from_table(sc.train, **SMALL)
     out = tmp_path_factory.mktemp("run")
     tr = docking_trainer(sc, cfg, out, seed=0)

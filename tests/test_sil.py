@@ -122,6 +122,22 @@ def test_fast_math_and_bad_dirs_refused(art, tmp_path):
         build(empty, build_root=tmp_path)
 
 
+
+def test_the_manifest_is_required_and_must_match_the_header(art, tmp_path):
+    d = _copy_c(art, tmp_path)
+    manifest = json.loads((d / "manifest.json").read_text())
+    (d / "manifest.json").unlink()  # the header alone is not read for the prefix or precision
+    with pytest.raises(CBuildError, match="no manifest.json"):
+        cbuild.inspect_dir(d)
+    manifest["c_api"]["n_in"] = 12
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CBuildError, match="RPOD_POLICY_N_IN is 13 in the header but 12 in manifest.json"):
+        cbuild.inspect_dir(d)
+    del manifest["options"]
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CBuildError, match="not a manifest written by `rpod codegen`"):
+        cbuild.inspect_dir(d)
+
 # ------------------------------------------------------------------------------------------ equivalence
 def test_c_equals_torch_equals_onnxruntime(ctrls, sc, art):
     tc, oc, cc = ctrls

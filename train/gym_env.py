@@ -3,17 +3,19 @@
 Same plant and reward code as the vectorised torch env used for training (rpod.plant, rpod.reward).
 Action: normalised [-1, 1]^6 (x actuator limits -> [F (N), L (N*m)] in I). Observation: the 13-dim state.
 Reward: r1 + r2 of the paper (per-term values in `info["reward_terms"]`). Terminates on docking;
-truncates at the time limit (default: the training episode, 150 s).
+truncates at the time limit (default: the training episode, 150 s). The scenario is the Apollo one
+(configs/apollo.toml) unless another Scenario or TOML path is passed.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from rpod.config import Scenario, load_scenario
+from rpod.config import DEFAULT_CONFIG, Scenario, load_scenario
 from rpod.errors import InputError
 from rpod.initial import initial_states, sample_range
 from rpod.plant import collided, docked, step
@@ -23,7 +25,7 @@ from rpod.reward import reward_terms, split_rewards
 class ApolloDockingEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario: Scenario | str | None = None, range_name: str = "train",
+    def __init__(self, scenario: Scenario | str | Path = DEFAULT_CONFIG, range_name: str = "train",
                  max_episode_s: float | None = None) -> None:
         super().__init__()
         self.sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from rpod.config import ConfigError, load_scenario
+from rpod.config import DEFAULT_CONFIG, ConfigError, load_scenario
 from rpod.train.config import train_config_from_table
 from rpod.train.curves import plot_training
 from rpod.train.ppo import docking_trainer
@@ -41,7 +41,7 @@ def train_smoke_policy(out_dir: str | Path, seed: int = 0) -> Path:
     benchmarks of export, codegen and SIL that need a real policy file but not a good one."""
     from rpod.train.checkpoint import atomic_save
 
-    sc = load_scenario()
+    sc = load_scenario(DEFAULT_CONFIG)
     cfg = train_config_from_table(sc.train, num_envs=32, rollout_steps=16, minibatches=2, epochs=2)
     trainer = docking_trainer(sc, cfg, out_dir, seed=seed)
     trainer.evaluate = None  # no edge-case test: write the policy file directly
