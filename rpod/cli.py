@@ -292,3 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(result, dict) and result.get("pass") is False:
         return 1
     return 0
+
+
+if __name__ == "__main__":  # `python -m rpod.cli`, the same as `python -m rpod`
+    sys.exit(main())

@@ -5,5 +5,6 @@ open-loop equivalence on many states, closed-loop Monte Carlo with identical out
 against the 1 ms budget, and a report with plots (`rpod sil`, `rpod pipeline`).
 
 Modules: cbuild (cffi build + cache), controllers (Torch / ONNX Runtime / C adapters), equivalence
-(open and closed loop), latency, report, run (run_sil).
+(open and closed loop), latency, report, run (run_sil), pipeline (run_pipeline: export -> codegen ->
+compile -> SIL, `rpod pipeline`).
 """
