@@ -18,14 +18,14 @@ from typing import Any
 
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "apollo.toml"
+from rpod.errors import RpodError
+from rpod.paths import DEFAULT_CONFIG, REPO_ROOT  # noqa: F401  (REPO_ROOT re-exported: rpod.config is where callers look)
 
 # Sections that describe how a controller is made, not the scenario itself: they are not hashed.
 _NON_SCENARIO_SECTIONS = ("train", "baseline")
 
 
-class ConfigError(ValueError):
+class ConfigError(RpodError):
     """A scenario file is missing a key, has a wrong type or a physically impossible value."""
 
 
@@ -315,13 +315,15 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
     )
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Load and validate a scenario TOML file (default: configs/apollo.toml)."""
-    p = Path(path) if path is not None else DEFAULT_CONFIG
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario TOML file (the paper's: DEFAULT_CONFIG, configs/apollo.toml)."""
+    p = Path(path)
     try:
         text = p.read_text()
     except OSError as exc:
         raise ConfigError(f"cannot read scenario file {p}: {exc.strerror}") from exc
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not a text file (a scenario is UTF-8 TOML)") from None
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -40,6 +40,7 @@ from typing import Any
 import cffi
 
 from rpod.config import REPO_ROOT
+from rpod.errors import RpodError
 
 FLIGHT_FLAGS: tuple[str, ...] = ("-O2", "-std=c99", "-ffp-contract=off")
 DEFAULT_BUILD_ROOT = REPO_ROOT / "build" / "cffi"
@@ -48,10 +49,8 @@ _CTYPES = {"float": "float", "double": "double"}
 _MAIN_RE = re.compile(r"^\s*int\s+main\s*\(", re.MULTILINE)
 
 
-class CBuildError(ValueError):
-    """The generated directory is unusable, no C compiler was found, or the code does not compile.
-
-    A ValueError: bad input to the harness, reported by the CLI as one line and a non-zero exit."""
+class CBuildError(RpodError):
+    """The generated directory is unusable, no C compiler was found, or the code does not compile."""
 
 
 @dataclass(frozen=True)
@@ -103,47 +102,44 @@ class BuiltModule:
 
 # ------------------------------------------------------------------------------------------ inspect
 def inspect_dir(c_dir: str | os.PathLike) -> CInfo:
-    """Read prefix, precision and dimensions of a directory written by `rpod codegen`."""
+    """Read prefix, precision and dimensions of a directory written by `rpod codegen` (its manifest.json);
+    the header's <P>_N_IN / <P>_N_OUT macros must agree with the manifest."""
     d = Path(c_dir)
     if not d.is_dir():
         raise CBuildError(f"{d}: not a directory (expected the output of `rpod codegen`)")
-    manifest: dict = {}
     mpath = d / "manifest.json"
-    if mpath.is_file():
-        try:
-            manifest = json.loads(mpath.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CBuildError(f"{mpath}: unreadable manifest ({exc})") from None
-    opts = manifest.get("options", {})
-    prefix = opts.get("prefix") or manifest.get("prefix")
-    if not prefix:
-        heads = [h for h in sorted(d.glob("*.h")) if re.search(r"\b\w+_step\s*\(", h.read_text(errors="replace"))]
-        if len(heads) != 1:
-            raise CBuildError(f"{d}: no manifest.json with options.prefix, and no single header declaring "
-                              f"<prefix>_step (found {[h.name for h in heads]})")
-        prefix = heads[0].stem
+    if not mpath.is_file():
+        raise CBuildError(f"{d}: no manifest.json (expected the output of `rpod codegen`)")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CBuildError(f"{mpath}: unreadable manifest ({exc})") from None
+    opts = manifest.get("options") if isinstance(manifest, dict) else None
+    api = manifest.get("c_api") if isinstance(manifest, dict) else None
+    if not isinstance(opts, dict) or not isinstance(api, dict):
+        raise CBuildError(f"{mpath}: not a manifest written by `rpod codegen` (no options / c_api tables)")
+    prefix = opts.get("prefix")
+    if not isinstance(prefix, str) or not re.fullmatch(r"[A-Za-z_]\w*", prefix):
+        raise CBuildError(f"{mpath}: options.prefix must be a C identifier, got {prefix!r}")
+    precision = opts.get("precision")
+    if precision not in _CTYPES:
+        raise CBuildError(f"{d}: unknown precision {precision!r}")
     header = d / f"{prefix}.h"
     if not header.is_file():
         raise CBuildError(f"{d}: header {header.name} missing")
     htext = header.read_text(errors="replace")
-    precision = opts.get("precision") or manifest.get("precision")
-    if not precision:
-        m = re.search(rf"\b{prefix}_step\s*\(\s*const\s+(float|double)\b", htext)
-        precision = m.group(1) if m else "float"
-    if precision not in _CTYPES:
-        raise CBuildError(f"{d}: unknown precision {precision!r}")
     P = prefix.upper()
-    api = manifest.get("c_api", {})
     dims = {}
     for key, macro in (("n_in", f"{P}_N_IN"), ("n_out", f"{P}_N_OUT")):
         m = re.search(rf"#\s*define\s+{macro}\s+\(?\s*(\d+)", htext)
-        from_header = int(m.group(1)) if m else None
-        from_manifest = api.get(key, manifest.get(key))
-        if from_header is None and from_manifest is None:
-            raise CBuildError(f"{header}: no {macro} macro and no c_api.{key} in manifest.json")
-        if from_header is not None and from_manifest is not None and int(from_manifest) != from_header:
-            raise CBuildError(f"{d}: {macro} is {from_header} in the header but {from_manifest} in manifest.json")
-        dims[key] = int(from_header if from_header is not None else from_manifest)
+        from_manifest = api.get(key)
+        if not isinstance(from_manifest, int) or isinstance(from_manifest, bool) or from_manifest <= 0:
+            raise CBuildError(f"{mpath}: c_api.{key} must be a positive integer, got {from_manifest!r}")
+        if m is None:
+            raise CBuildError(f"{header}: no {macro} macro")
+        if int(m.group(1)) != from_manifest:
+            raise CBuildError(f"{d}: {macro} is {m.group(1)} in the header but {from_manifest} in manifest.json")
+        dims[key] = from_manifest
     sources = []
     for c in sorted(d.glob("*.c")):
         if _MAIN_RE.search(c.read_text(errors="replace")):
@@ -190,6 +186,24 @@ def _check_flags(flags: tuple[str, ...]) -> None:
     if bad:
         raise CBuildError(f"refusing flags {bad}: flight code is built without fast-math (IEEE semantics are "
                           f"relied on for NaN checks and saturation)")
+
+
+def strict_compile(c_dir: str | os.PathLike) -> dict:
+    """`make` the generated library with its own strict flags (-Werror ...) in a scratch copy of c_dir.
+
+    Returns {"make": "ok", "compiler": [...], "warnings": [...]}, or {"skipped": "make not found"}."""
+    cc = find_compiler()
+    make = shutil.which("make")
+    if make is None:
+        return {"skipped": "make not found"}
+    with tempfile.TemporaryDirectory(prefix="rpod-make-") as tmp:
+        work = Path(tmp) / "c"
+        shutil.copytree(c_dir, work)
+        r = subprocess.run([make, "-C", str(work), f"CC={' '.join(cc)}"], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise CBuildError(f"`make` of {c_dir} with its strict flags failed:\n{(r.stderr or r.stdout).strip()}")
+        warnings = [ln for ln in (r.stderr or "").splitlines() if "warning" in ln]
+    return {"make": "ok", "compiler": cc, "warnings": warnings}
 
 
 # ------------------------------------------------------------------------------------------ cffi

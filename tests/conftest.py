@@ -4,7 +4,7 @@ import shutil
 import numpy as np
 import pytest
 
-from rpod.config import load_scenario
+from rpod.config import DEFAULT_CONFIG, load_scenario
 
 
 # Tools that .ci/run installs (apt): under CI=true a test that needs one of them fails when it is missing,
@@ -46,7 +46,7 @@ def require_tool():
 
 @pytest.fixture(scope="session")
 def sc():
-    return load_scenario()
+    return load_scenario(DEFAULT_CONFIG)
 
 
 @pytest.fixture
