@@ -8,7 +8,6 @@ itself: ONNX Runtime must agree with Torch on thousands of states, or nothing is
 from __future__ import annotations
 
 import io
-import json
 import warnings
 from pathlib import Path
 
@@ -17,16 +16,20 @@ import onnx
 import torch
 
 import rpod
+from rpod.errors import RpodError
+from rpod.export import metadata
 from rpod.fileio import write_bytes_atomic
 from rpod.initial import initial_states
+from rpod.export.metadata import TOLERANCE_FRACTION
 from rpod.plant import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS
 from rpod.train.policy import TorchPolicyController, load_deployed
 
 OPSET = 17
-TOLERANCE_FRACTION = 1e-5  # of each actuator limit
+FRAMES = ("state: r, v in I (m, m/s); q scalar-first Hamilton B->I; omega body rates (rad/s). "
+          "action: F (N), L (N*m) commanded in I, saturated per axis")
 
 
-class ExportError(RuntimeError):
+class ExportError(RpodError):
     pass
 
 
@@ -72,21 +75,11 @@ def export_policy(policy: str | Path, out: str | Path, n_verify: int = 4096) -> 
     m.producer_name = "rpod"
     m.producer_version = rpod.__version__
     m.doc_string = (f"rpod docking policy for scenario '{sc.name}': raw SI state -> saturated force/torque in I")
-    meta = {
-        "rpod.scenario": sc.name,
-        "rpod.scenario_hash": sc.hash,
-        "rpod.inputs": json.dumps([{"name": n, "unit": u} for n, u in zip(STATE_NAMES, STATE_UNITS)]),
-        "rpod.outputs": json.dumps([{"name": n, "unit": u} for n, u in zip(ACTION_NAMES, ACTION_UNITS)]),
-        "rpod.output_limits": json.dumps([float(v) for v in bundle.action_limit]),
-        "rpod.envelope": json.dumps(envelope),
-        "rpod.checkpoint_sha256": bundle.sha256,
-        "rpod.version": rpod.__version__,
-        "rpod.frames": "state: r, v in I (m, m/s); q scalar-first Hamilton B->I; omega body rates (rad/s). "
-                       "action: F (N), L (N*m) commanded in I, saturated per axis",
-    }
-    del m.metadata_props[:]
-    for k, v in meta.items():
-        m.metadata_props.add(key=k, value=v)
+    metadata.write_metadata(m, metadata.policy_metadata(
+        scenario=sc.name, scenario_hash=sc.hash,
+        inputs=list(zip(STATE_NAMES, STATE_UNITS)), outputs=list(zip(ACTION_NAMES, ACTION_UNITS)),
+        output_limits=[float(v) for v in bundle.action_limit], envelope=envelope,
+        checkpoint_sha256=bundle.sha256, version=rpod.__version__, frames=FRAMES))
     onnx.checker.check_model(m, full_check=True)
     m = onnx.shape_inference.infer_shapes(m, strict_mode=True)
     data = m.SerializeToString()

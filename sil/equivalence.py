@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from rpod.config import Scenario
+from rpod.export.metadata import TOLERANCE_FRACTION
 from rpod.initial import initial_states
 from rpod.montecarlo import MCResult, simulate
-
-TOLERANCE_FRACTION = 1e-5  # of each actuator limit, per output
 
 
 # ------------------------------------------------------------------------------------------ states

@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from rpod.export import metadata
 from rpod.sil.controllers import CController, OnnxController, TorchController
 from rpod.sil.equivalence import closed_loop, open_loop, open_loop_states
 from rpod.sil.latency import BUDGET_NS, machine_info, measure
@@ -72,7 +73,7 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
         if m_lim is not None and not np.allclose(m_lim, limits, rtol=1e-9, atol=0):
             notes.append(f"manifest output_limits {m_lim} differ from the scenario's {limits.tolist()}")
         meta = c_ctrl.info.manifest.get("metadata", {})
-        sha_c = meta.get("rpod.checkpoint_sha256")
+        sha_c = meta.get(metadata.CHECKPOINT_SHA256)
         if sha_c and sha_c != torch_ctrl.bundle.sha256:
             notes.append(f"{c_dir} was generated from checkpoint sha256 {sha_c[:12]}..., not from {policy} "
                          f"({torch_ctrl.bundle.sha256[:12]}...)")
