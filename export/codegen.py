@@ -1,7 +1,14 @@
 """ONNX -> dependency-free C99 controller (`rpod codegen`).
 
-generate() reads the ONNX graph into the per-sample IR of onnx_graph, lays out buffers
-and weights, renders the jinja2 templates and writes the output directory atomically:
+The stages, one module each:
+
+    onnx_graph  parse: load and check the ONNX file, fold constants, one handler per ONNX op -> ir.Program
+    passes      dead-code elimination, bias fusion; finiteness, layer grouping, buffer plan (passes.Analysis)
+    c_emit      print the step function's arrays and statements (opkinds.KINDS: how each op kind is C)
+    metadata    the rpod.* metadata contract: names, units, limits, envelope, provenance
+    kernels     rpod_mlp.h, the kernels, both precisions rendered from one template
+
+generate() runs them, renders the jinja2 templates and writes the output directory atomically:
 everything is produced in memory first, written into a temporary directory next to the
 target and renamed into place, so a failure never leaves a half-written directory.
 
@@ -20,27 +27,19 @@ import os
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import jinja2
-import numpy as np
 
-from .onnx_graph import (
-    BOOL,
-    FLOAT,
-    CodegenError,
-    Const,
-    IOInfo,
-    Op,
-    Operand,
-    Program,
-    Ref,
-    build_program,
-    load_model,
-    read_io_info,
-)
+from rpod import __version__
+
+from . import metadata, passes
+from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
+from .ir import CodegenError, Program, Ref
+from .metadata import IOInfo, MetadataError
+from .onnx_graph import build_program, load_model
+from .opkinds import KINDS
 
 __all__ = ["CodegenError", "generate", "GENERATOR_NAME"]
 
@@ -59,364 +58,20 @@ _STATUS = (
 )
 
 
-def _generator_version() -> str:
-    try:
-        from rpod import __version__  # type: ignore[attr-defined]
-
-        return str(__version__)
-    except Exception:
-        return "0.1.0"
-
-
-# ---------------------------------------------------------------------------------------------
-# C literals and text
-
-
-@dataclass(frozen=True)
-class _Prec:
-    name: str  # "float" | "double"
-    ctype: str
-    sfx: str  # kernel suffix
-    pad: int  # dense outputs are padded to a multiple of this (32 bytes)
-    huge: str
-
-    def lit(self, v: float) -> str:
-        """Exact C literal: 9 significant digits round-trip binary32, 17 binary64."""
-        v = float(v)
-        if math.isnan(v):
-            raise CodegenError("NaN constant")
-        if self.name == "float":
-            v = float(np.float32(v))
-        if math.isinf(v):
-            return f"{'-' if v < 0 else ''}{self.huge}"
-        return f"{v:.8e}f" if self.name == "float" else f"{v:.16e}"
-
-    def expr(self, v: float) -> str:
-        """A literal for use inside an expression (negative values parenthesised)."""
-        text = self.lit(v)
-        return f"({text})" if text.startswith("-") else text
-
-
-_PRECISIONS = {
-    "float": _Prec("float", "float", "_f", 8, "HUGE_VALF"),
-    "double": _Prec("double", "double", "_d", 4, "HUGE_VAL"),
-}
-
-
-def _comment(text: str) -> str:
-    """Make arbitrary (metadata, node name) text safe inside a C block comment."""
-    text = "".join(ch if 32 <= ord(ch) < 127 else "?" for ch in str(text).replace("\n", " "))
-    return text.replace("*/", "* /").replace("/*", "/ *").replace("??", "? ?").replace("\\", "/")
-
-
-def _round_up(n: int, m: int) -> int:
-    return (n + m - 1) // m * m
-
-
-def _format_rows(items: list[str], indent: str, per_line: int) -> list[str]:
-    lines = []
-    for k in range(0, len(items), per_line):
-        chunk = ", ".join(items[k : k + per_line])
-        lines.append(f"{indent}{chunk}{',' if k + per_line < len(items) else ''}")
-    return lines
-
-
-# ---------------------------------------------------------------------------------------------
-# buffer plan
-
-
-@dataclass
-class _Buffer:
-    name: str
-    kind: str
-    size: int
-
-
-class _Plan:
-    """Stack buffers for the per-sample values, reused once a value is dead (linear scan)."""
-
-    def __init__(self, prog: Program, pad: int) -> None:
-        self.prog = prog
-        self.span: dict[int, int] = {0: prog.n_in}  # elements written (dense outputs are padded)
-        self.buf: dict[int, str] = {0: "in"}
-        self.buffers: list[_Buffer] = []
-        last: dict[int, int] = {}
-        for k, op in enumerate(prog.ops):
-            for a in op.args:
-                if isinstance(a, Ref):
-                    last[a.vid] = k
-        last[prog.output] = len(prog.ops)
-        free: list[_Buffer] = []
-        by_name: dict[str, _Buffer] = {}
-        for k, op in enumerate(prog.ops):
-            out = prog.values[op.out]
-            refs = [a for a in op.args if isinstance(a, Ref)]
-            if op.kind == "dense":
-                span = _round_up(out.length, pad)
-            elif op.kind == "act":
-                span = self.span[refs[0].vid]
-            else:
-                span = out.length
-            self.span[op.out] = span
-            chosen: _Buffer | None = None
-            if op.kind != "dense":  # elementwise: may overwrite an operand that dies here
-                for a in refs:
-                    v = prog.values[a.vid]
-                    if a.vid != 0 and last[a.vid] == k and v.kind == out.kind and v.length == out.length:
-                        chosen = by_name[self.buf[a.vid]]
-                        break
-            if chosen is None:
-                same = [b for b in free if b.kind == out.kind]
-                if same:
-                    chosen = max(same, key=lambda b: (b.size, b.name))
-                    free.remove(chosen)
-                else:
-                    prefix = "m" if out.kind == BOOL else "b"
-                    chosen = _Buffer(f"{prefix}{len(self.buffers)}", out.kind, 0)
-                    self.buffers.append(chosen)
-                    by_name[chosen.name] = chosen
-            chosen.size = max(chosen.size, span)
-            self.buf[op.out] = chosen.name
-            # release operands that die here (after allocating: a length-1 operand must not
-            # share a buffer with a longer result it is broadcast into)
-            for a in {r.vid for r in refs}:
-                if a != 0 and last[a] == k and self.buf[a] != chosen.name:
-                    b = by_name[self.buf[a]]
-                    if b not in free:
-                        free.append(b)
-
-
-# ---------------------------------------------------------------------------------------------
-# C emission
-
-
-class _Emitter:
-    def __init__(self, prog: Program, prec: _Prec, prefix: str) -> None:
-        self.prog = prog
-        self.p = prec
-        self.prefix = prefix
-        self.plan = _Plan(prog, prec.pad)
-        self.arrays: list[str] = []
-        self.body: list[str] = []
-        self._const_names: dict[tuple[str, bytes], str] = {}
-        self.layers: list[dict[str, Any]] = []
-        self.op_list: list[dict[str, Any]] = []
-        # values already known finite: the input (checked on entry), checked dense outputs, and what
-        # finiteness-preserving activations make of them; a dense layer re-checks only other inputs
-        self.finite: set[int] = {0}
-
-    # -- arrays -------------------------------------------------------------------------------
-
-    def _vector_literals(self, vec: np.ndarray, kind: str) -> list[str]:
-        if kind == BOOL:
-            return ["1u" if bool(v) else "0u" for v in vec]
-        return [self.p.lit(v) for v in vec]
-
-    def _const_array(self, c: Const, kind: str) -> str:
-        key = (c.origin + kind, np.ascontiguousarray(c.array).tobytes())
-        if key in self._const_names:
-            return self._const_names[key]
-        name = f"k_c{len(self._const_names)}"
-        self._const_names[key] = name
-        ctype = "uint8_t" if kind == BOOL else self.p.ctype
-        lines = [f"/* {_comment(c.origin)}, {c.array.size} values */",
-                 f"static const {ctype} {name}[{c.array.size}] = {{"]
-        lines += _format_rows(self._vector_literals(c.array, kind), "    ", 4 if kind != BOOL else 16)
-        lines.append("};")
-        self.arrays.append("\n".join(lines))
-        return name
-
-    def _dense_arrays(self, j: int, op: Op) -> tuple[str, str]:
-        assert op.weight is not None
-        w = op.weight
-        n_in, n_out = w.shape
-        span = self.plan.span[op.out]
-        wp = np.zeros((n_in, span))
-        wp[:, :n_out] = w
-        bp = np.zeros(span)
-        if op.bias is not None:
-            bp[:n_out] = op.bias
-        with np.errstate(over="ignore"):
-            fits = np.isfinite(wp.astype(np.float32)).all() and np.isfinite(bp.astype(np.float32)).all()
-        if self.p.name == "float" and not fits:
-            raise CodegenError(f"weights of node {op.node!r} overflow float; use precision=double")
-        wname, bname = f"k_l{j}_w", f"k_l{j}_b"
-        padnote = f" + {span - n_out} zero columns (whole 32-byte vectors)" if span > n_out else ""
-        lines = [
-            f"/* Dense {j} weight, node \"{_comment(op.node)}\" ({op.op_type}): {_comment(op.attrs['origin'])}.",
-            f" * Stored [in {n_in}][out {n_out}{padnote}] for the per-input axpy loop. */",
-            f"static const {self.p.ctype} {wname}[{n_in}][{span}] = {{",
-        ]
-        for i in range(n_in):
-            lines.append(f"    {{ /* in {i} */")
-            lines += _format_rows([self.p.lit(v) for v in wp[i]], "        ", 4)
-            lines.append("    }," if i + 1 < n_in else "    }")
-        lines.append("};")
-        self.arrays.append("\n".join(lines))
-        src = "zeros (no bias in the ONNX graph)" if op.bias is None else "from the same node(s)"
-        lines = [f"/* Dense {j} bias, {n_out} values{padnote}: {src}. */",
-                 f"static const {self.p.ctype} {bname}[{span}] = {{"]
-        lines += _format_rows([self.p.lit(v) for v in bp], "    ", 4)
-        lines.append("};")
-        self.arrays.append("\n".join(lines))
-        return wname, bname
-
-    # -- statements ---------------------------------------------------------------------------
-
-    def _operand(self, a: Operand, kind: str, n: int) -> str:
-        """C expression for element i of an operand broadcast to length n."""
-        if isinstance(a, Ref):
-            idx = "0" if self.prog.values[a.vid].length == 1 else "i"
-            return f"{self.plan.buf[a.vid]}[{idx}]"
-        if a.array.size == 1:
-            return "1u" if kind == BOOL and bool(a.array[0]) else "0u" if kind == BOOL else self.p.expr(a.array[0])
-        return f"{self._const_array(a, kind)}[i]"
-
-    def _elementwise(self, op: Op, dst: str, n: int, expr: str) -> None:
-        if n == 1:
-            self.body.append(f"    {dst}[0] = {expr.replace('[i]', '[0]')};")
-        else:
-            self.body += [f"    for (i = 0u; i < {n}u; ++i) {{", f"        {dst}[i] = {expr};", "    }"]
-
-    def _dense(self, j: int, op: Op) -> None:
-        assert op.weight is not None
-        x = op.args[0]
-        assert isinstance(x, Ref)
-        n_in, n_out = op.weight.shape
-        span = self.plan.span[op.out]
-        xb, yb = self.plan.buf[x.vid], self.plan.buf[op.out]
-        w, bias = self._dense_arrays(j, op)
-        s = self.p.sfx
-        self.body.append(f"    /* Dense {j}: {op.op_type} \"{_comment(op.node)}\", {n_in} -> {n_out} */")
-        if x.vid not in self.finite:
-            self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_in}u, {xb});")
-        groups = n_in // 4
-        if groups:
-            self.body.append(
-                f"    rpod_mlp_bias_axpy4{s}({span}u, &{xb}[0], {w}[0], {w}[1], {w}[2], {w}[3], {bias}, {yb});")
-        else:
-            self.body.append(f"    rpod_mlp_bias_axpy{s}({span}u, {xb}[0], {w}[0], {bias}, {yb});")
-        if groups > 1:
-            self.body += [
-                f"    for (i = 4u; i < {4 * groups}u; i += 4u) {{",
-                f"        rpod_mlp_axpy4{s}({span}u, &{xb}[i], {w}[i], {w}[i + 1u], {w}[i + 2u], {w}[i + 3u], {yb});",
-                "    }",
-            ]
-        first_single = 4 * groups if groups else 1
-        if first_single < n_in:
-            self.body += [
-                f"    for (i = {first_single}u; i < {n_in}u; ++i) {{",
-                f"        rpod_mlp_axpy{s}({span}u, {xb}[i], {w}[i], {yb});",
-                "    }",
-            ]
-        self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_out}u, {yb});")
-        self.finite.add(op.out)
-
-    def _act(self, op: Op) -> None:
-        x = op.args[0]
-        assert isinstance(x, Ref)
-        src, dst = self.plan.buf[x.vid], self.plan.buf[op.out]
-        n = self.plan.span[op.out]
-        fn, s = op.attrs["fn"], self.p.sfx
-        if x.vid in self.finite and fn in ("tanh", "sigmoid", "relu", "clip"):  # finite in, finite out
-            self.finite.add(op.out)
-        self.body.append(f"    /* {op.op_type} \"{_comment(op.node)}\" */")
-        if fn == "leaky_relu":
-            self.body.append(f"    rpod_mlp_leaky_relu_vec{s}({n}u, {self.p.expr(op.attrs['alpha'])}, {src}, {dst});")
-        elif fn == "clip":
-            lo, hi = self.p.expr(op.attrs["lo"]), self.p.expr(op.attrs["hi"])
-            self.body.append(f"    rpod_mlp_clip_vec{s}({n}u, {lo}, {hi}, {src}, {dst});")
-        else:
-            self.body.append(f"    rpod_mlp_{fn}_vec{s}({n}u, {src}, {dst});")
-
-    def _inline(self, op: Op) -> None:
-        out = self.prog.values[op.out]
-        n, dst = out.length, self.plan.buf[op.out]
-        f = lambda a, kind=FLOAT: self._operand(a, kind, n)  # noqa: E731
-        zero = self.p.lit(0.0)
-        if op.kind == "neg":
-            expr = f"-{f(op.args[0])}"
-        elif op.kind == "binary":
-            a, b = f(op.args[0]), f(op.args[1])
-            fn = op.attrs["fn"]
-            if fn in ("add", "sub", "mul", "div"):
-                expr = f"{a} {dict(add='+', sub='-', mul='*', div='/')[fn]} {b}"
-            else:  # NaN-propagating min/max: a NaN in either operand gives NaN
-                cmp = "<" if fn == "min" else ">"
-                expr = f"(({a} {cmp} {b}) | ({a} != {a})) ? {a} : {b}"
-        elif op.kind == "compare":
-            cmp = dict(lt="<", gt=">", le="<=", ge=">=")[op.attrs["fn"]]
-            expr = f"(uint8_t)({f(op.args[0])} {cmp} {f(op.args[1])})"
-        elif op.kind == "where":
-            expr = f"({f(op.args[0], BOOL)} != 0u) ? {f(op.args[1])} : {f(op.args[2])}"
-        elif op.kind == "not":
-            expr = f"(uint8_t)({f(op.args[0], BOOL)} == 0u)"
-        elif op.kind == "cast_bool":
-            expr = f"(uint8_t)({f(op.args[0])} != {zero})"
-        elif op.kind == "cast_float":
-            expr = f"({f(op.args[0], BOOL)} != 0u) ? {self.p.lit(1.0)} : {zero}"
-        else:  # pragma: no cover - onnx_graph only produces the kinds above
-            raise CodegenError(f"internal: unknown op kind {op.kind}")
-        self.body.append(f"    /* {op.op_type} \"{_comment(op.node)}\" */")
-        self._elementwise(op, dst, n, expr)
-
-    def _main_path(self) -> set[int]:
-        """Ops on the data path from the input to the output (Where: its selected values, not
-        its condition), so that e.g. the hemisphere-flip MatMul is not counted as an MLP layer."""
-        producer = {op.out: op for op in self.prog.ops}
-        path: set[int] = set()
-        vid = self.prog.output
-        while vid in producer:
-            op = producer[vid]
-            path.add(id(op))
-            data = op.args[1:] if op.kind == "where" else op.args
-            refs = [a for a in data if isinstance(a, Ref)]
-            if not refs:
-                break
-            vid = max(refs, key=lambda r: r.vid).vid  # the most recently computed operand
-        return path
-
-    def emit(self) -> None:
-        j = 0
-        main = self._main_path()
-        for k, op in enumerate(self.prog.ops):
-            vals = self.prog.values
-            info: dict[str, Any] = {
-                "kind": op.kind, "onnx_op": op.op_type, "node": op.node,
-                "in": [vals[a.vid].length if isinstance(a, Ref) else int(a.array.size) for a in op.args],
-                "out": vals[op.out].length,
-            }
-            if "fn" in op.attrs:
-                info["fn"] = op.attrs["fn"]
-            if op.kind == "dense":
-                j += 1
-                self._dense(j, op)
-                nxt = self.prog.ops[k + 1] if k + 1 < len(self.prog.ops) else None
-                act = "linear"
-                if nxt is not None and nxt.kind == "act" and isinstance(nxt.args[0], Ref) and nxt.args[0].vid == op.out \
-                        and nxt.attrs["fn"] != "clip":
-                    act = nxt.attrs["fn"]
-                assert op.weight is not None
-                self.layers.append({"index": j, "node": op.node, "onnx_op": op.op_type,
-                                    "in": int(op.weight.shape[0]), "out": int(op.weight.shape[1]),
-                                    "bias": op.bias is not None, "activation": act,
-                                    "role": "mlp" if id(op) in main else "preprocessing"})
-            elif op.kind == "act":
-                self._act(op)
-            else:
-                self._inline(op)
-            self.op_list.append(info)
-
-    def declarations(self) -> list[str]:
-        decls = []
-        for b in self.plan.buffers:
-            ctype = "uint8_t" if b.kind == BOOL else self.p.ctype
-            decls.append(f"{ctype} {b.name}[{b.size}];")
-        return decls
-
-    def stack_bytes(self) -> int:
-        width = 4 if self.p.name == "float" else 8
-        return sum(b.size * (1 if b.kind == BOOL else width) for b in self.plan.buffers)
+def _op_list(prog: Program) -> list[dict[str, Any]]:
+    """The ops as the manifest lists them (kind and fn from the op's row in opkinds.KINDS)."""
+    ops = []
+    for op in prog.ops:
+        row = KINDS[op.kind]
+        info: dict[str, Any] = {
+            "kind": row.family, "onnx_op": op.op_type, "node": op.node,
+            "in": [prog.values[a.vid].length if isinstance(a, Ref) else int(a.array.size) for a in op.args],
+            "out": prog.values[op.out].length,
+        }
+        if row.fn is not None:
+            info["fn"] = row.fn
+        ops.append(info)
+    return ops
 
 
 # ---------------------------------------------------------------------------------------------
@@ -435,16 +90,17 @@ def _index_macros(items: list[dict[str, str]], stem: str) -> list[tuple[str, int
     return [(f"{stem}_{s}", i) for i, s in enumerate(idents)]
 
 
-def _render(prog: Program, io: IOInfo, prec: _Prec, prefix: str, onnx_sha: str) -> tuple[dict[str, bytes], dict[str, Any]]:
-    em = _Emitter(prog, prec, prefix)
+def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -> tuple[dict[str, bytes], dict[str, Any]]:
+    analysis = passes.analyse(prog, prec.pad)
+    em = Emitter(prog, analysis, prec)
     em.emit()
+    layers = analysis.layers
     P = prefix.upper()
-    version = _generator_version()
-    out_vid = prog.output
-    out_buf = em.plan.buf[out_vid]
+    version = __version__
+    out_buf = analysis.plan.buf[prog.output]
     envelope_arrays = None
     if io.envelope is not None:
-        envelope_arrays = {k: _format_rows([prec.lit(v) for v in io.envelope[k]], "    ", 4) for k in ("lo", "hi")}
+        envelope_arrays = {k: format_rows([prec.lit(v) for v in io.envelope[k]], "    ", 4) for k in ("lo", "hi")}
     bench_box = {"lo": [], "hi": []}
     for i in range(prog.n_in):  # the bench draws its inputs from the envelope (or [-1, 1])
         lo = io.envelope["lo"][i] if io.envelope else -1.0
@@ -453,7 +109,7 @@ def _render(prog: Program, io: IOInfo, prec: _Prec, prefix: str, onnx_sha: str) 
             lo, hi = -1.0, 1.0
         bench_box["lo"].append(prec.lit(lo))
         bench_box["hi"].append(prec.lit(hi))
-    mlp = [layer for layer in em.layers if layer["role"] == "mlp"]
+    mlp = [layer for layer in layers if layer["role"] == "mlp"]
     network = " -> ".join(
         [str(prog.n_in)] + [f"{l['out']} {l['activation']}" if l["activation"] != "linear" else str(l["out"]) for l in mlp]
     )
@@ -461,21 +117,20 @@ def _render(prog: Program, io: IOInfo, prec: _Prec, prefix: str, onnx_sha: str) 
         "prefix": prefix, "P": P, "T": prec.ctype, "sfx": prec.sfx, "precision": prec.name,
         "generator": GENERATOR_NAME, "version": version, "sha256": onnx_sha,
         "n_in": prog.n_in, "n_out": prog.n_out,
-        "inputs": [{"name": _comment(v["name"]), "unit": _comment(v["unit"])} for v in io.inputs],
-        "outputs": [{"name": _comment(v["name"]), "unit": _comment(v["unit"])} for v in io.outputs],
+        "inputs": [{"name": comment(v["name"]), "unit": comment(v["unit"])} for v in io.inputs],
+        "outputs": [{"name": comment(v["name"]), "unit": comment(v["unit"])} for v in io.outputs],
         "limits": None if io.limits is None else [f"{v:g}" for v in io.limits],
         "envelope": None if io.envelope is None else {k: [f"{v:g}" for v in io.envelope[k]] for k in ("lo", "hi")},
         "envelope_arrays": envelope_arrays,
-        "meta": [(f"{k}:".ljust(24), _comment(v)) for k, v in sorted(prog.metadata.items()) if k.startswith("rpod.")
-                 and k not in ("rpod.inputs", "rpod.outputs", "rpod.output_limits", "rpod.envelope")],
+        "meta": [(f"{k}:".ljust(24), comment(v)) for k, v in metadata.provenance(prog.metadata)],
         "status": _STATUS,
         "in_macros": _index_macros(io.inputs, f"{P}_IN"),
         "out_macros": _index_macros(io.outputs, f"{P}_OUT"),
-        "network": network, "layers": em.layers,
-        "onnx_input": _comment(prog.input_name), "onnx_output": _comment(prog.output_name),
+        "network": network, "layers": layers,
+        "onnx_input": comment(prog.input_name), "onnx_output": comment(prog.output_name),
         "arrays": em.arrays, "decls": em.declarations(), "body": em.body,
         "out_buf": out_buf, "zero": prec.lit(0.0), "stack_bytes": em.stack_bytes(),
-        "bench_lo": _format_rows(bench_box["lo"], "    ", 4), "bench_hi": _format_rows(bench_box["hi"], "    ", 4),
+        "bench_lo": format_rows(bench_box["lo"], "    ", 4), "bench_hi": format_rows(bench_box["hi"], "    ", 4),
     }
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(_TEMPLATES)),
@@ -511,8 +166,8 @@ def _render(prog: Program, io: IOInfo, prec: _Prec, prefix: str, onnx_sha: str) 
         "io": {"inputs": io.inputs, "outputs": io.outputs},
         "output_limits": io.limits,
         "envelope": io.envelope,
-        "layers": em.layers,
-        "ops": em.op_list,
+        "layers": layers,
+        "ops": _op_list(prog),
         "metadata": dict(sorted(prog.metadata.items())),
         "tanh": {"method": "expm1 Taylor series + doubling, branch-free", "max_abs_err":
                  1.0e-7 if prec.name == "float" else 3.0e-16},
@@ -584,13 +239,16 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     "not an ONNX model: <path>: <reason>") and then leaves no output directory behind.
     """
     _check_prefix(prefix)
-    if precision not in _PRECISIONS:
+    if precision not in PRECISIONS:
         raise CodegenError(f"invalid precision {precision!r}: use 'float' or 'double'")
     path = Path(onnx_path)
     model = load_model(path)
     onnx_sha = hashlib.sha256(path.read_bytes()).hexdigest()
-    prog = build_program(model)
-    io = read_io_info(prog)
-    files, manifest = _render(prog, io, _PRECISIONS[precision], prefix, onnx_sha)
+    prog = passes.optimise(build_program(model))
+    try:
+        io = metadata.read_io_info(prog.metadata, prog.n_in, prog.n_out)
+    except MetadataError as exc:
+        raise CodegenError(str(exc)) from None
+    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, onnx_sha)
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -1,101 +1,32 @@
-"""Read an ONNX feed-forward network into a flat, per-sample IR for C code generation.
+"""Parse an ONNX feed-forward network into the per-sample IR of export/ir.py.
 
-The graph is evaluated symbolically, node by node in (required) topological order:
-every value is either a constant (`Const`, folded with the ONNX reference evaluator
-whenever all inputs of a node are constant) or a run-time per-sample vector (`Ref`;
-the batch dimension is implicit and never mixed into the data).  Run-time nodes become
-`Op`s of a small instruction set:
+Two steps, node by node in the (required) topological order of the graph:
 
-- ``dense``   y = b + x W with W stored [in][out] (Gemm, MatMul, MatMul + Add)
-- ``act``     tanh / sigmoid / relu / leaky_relu / clip, executed by c_runtime kernels
-- ``neg``, ``binary`` (add sub mul div min max), ``compare`` (lt gt le ge), ``where``,
-  ``not``, ``cast_bool`` / ``cast_float``: elementwise with broadcasting of length-1
-  vectors, emitted as inline loops (the quaternion hemisphere flip, normalisation and
-  output scaling are such ops).
+1. constant folding (`fold_constants`): a node whose inputs are all constant (initializers,
+   Constant nodes, results of folded nodes) is evaluated with the ONNX reference evaluator;
+   whatever its op type, nothing of it reaches the C code but the resulting tensor;
+2. translation: every other node depends on the model input and becomes IR ops through its
+   handler in `_HANDLERS` (Gemm -> "dense", Tanh -> "tanh", Add -> "add", ...; the kinds and how
+   each becomes C are in opkinds.KINDS). A node without a handler is an unsupported op.
 
-Shapes come from the graph's initializers, nothing here knows about docking.
+The graph's metadata_props are carried over as they are; nothing here knows what they mean
+(export/metadata.py does), nor anything about docking. Shapes come from the initializers.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Union
+from typing import Any, Callable
 
 import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from .ir import BOOL, FLOAT, CodegenError, Const, Op, Operand, Program, Ref, Value
+from .opkinds import KINDS
 
-class CodegenError(Exception):
-    """A model that cannot be turned into C; the message names the problem (and the node)."""
-
-
-FLOAT = "float"
-BOOL = "bool"
-
-_ACTIVATIONS = ("tanh", "sigmoid", "relu", "leaky_relu", "clip")
-
-
-@dataclass(frozen=True)
-class Const:
-    """A compile-time tensor (original ONNX shape) and where it came from, for C comments."""
-
-    array: np.ndarray
-    origin: str
-
-
-@dataclass(frozen=True)
-class Ref:
-    """A run-time per-sample vector, by value id."""
-
-    vid: int
-
-
-Operand = Union[Ref, Const]
-
-
-@dataclass
-class Value:
-    length: int
-    kind: str  # FLOAT or BOOL
-
-
-@dataclass
-class Op:
-    kind: str
-    out: int
-    args: list[Operand]
-    node: str  # ONNX node name(s), for comments and the manifest
-    op_type: str  # ONNX op type(s), e.g. "Gemm" or "MatMul+Add"
-    attrs: dict[str, Any] = field(default_factory=dict)
-    # dense only: weight [in, out] and bias [out] (float64, exact copies of the ONNX data)
-    weight: np.ndarray | None = None
-    bias: np.ndarray | None = None
-
-
-@dataclass
-class Program:
-    """The whole network as straight-line per-sample ops from value 0 (the input)."""
-
-    values: list[Value]
-    ops: list[Op]
-    output: int
-    input_name: str
-    output_name: str
-    opset: int
-    producer: str
-    metadata: dict[str, str]
-
-    @property
-    def n_in(self) -> int:
-        return self.values[0].length
-
-    @property
-    def n_out(self) -> int:
-        return self.values[self.output].length
+__all__ = ["CodegenError", "SUPPORTED_OPS", "build_program", "fold_constants", "load_model"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -150,6 +81,8 @@ class _Builder:
         return self.values[r.vid]
 
     def emit(self, kind: str, length: int, vkind: str, args: list[Operand], node: str, op_type: str, **kw: Any) -> Ref:
+        if kind not in KINDS:  # pragma: no cover - a handler/table mismatch is a generator bug
+            raise CodegenError(f"internal: op kind {kind!r} has no row in opkinds.KINDS")
         out = self.new(length, vkind)
         self.ops.append(Op(kind=kind, out=out.vid, args=args, node=node, op_type=op_type, **kw))
         return out
@@ -284,7 +217,7 @@ def _h_binary(fn: str) -> Handler:
         acc = ops[0]
         for nxt in ops[1:]:  # variadic Min/Max fold left
             n = _broadcast([_length(b, acc, "operand"), _length(b, nxt, "operand")])
-            acc = b.emit("binary", n, FLOAT, [acc, nxt], label, node.op_type, attrs={"fn": fn})
+            acc = b.emit(fn, n, FLOAT, [acc, nxt], label, node.op_type)
         return acc
 
     return h
@@ -296,7 +229,7 @@ def _h_compare(fn: str) -> Handler:
         if any(_kind(b, x) != FLOAT for x in ops):
             raise _NodeError("operands must be floating point")
         n = _broadcast([_length(b, x, "operand") for x in ops])
-        return b.emit("compare", n, BOOL, ops, label, node.op_type, attrs={"fn": fn})
+        return b.emit(fn, n, BOOL, ops, label, node.op_type)
 
     return h
 
@@ -315,10 +248,10 @@ def _h_where(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Opera
 def _h_act(fn: str) -> Handler:
     def h(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operand:
         x = _require_ref(b, args[0], FLOAT, "the input")
-        attrs: dict[str, Any] = {"fn": fn}
+        attrs: dict[str, Any] = {}
         if fn == "leaky_relu":
             attrs["alpha"] = float(_attrs(node).get("alpha", 0.01))
-        return b.emit("act", b.value(x).length, FLOAT, [x], label, node.op_type, attrs=attrs)
+        return b.emit(fn, b.value(x).length, FLOAT, [x], label, node.op_type, attrs=attrs)
 
     return h
 
@@ -334,12 +267,17 @@ def _h_clip(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operan
     if math.isnan(lo) or math.isnan(hi):
         raise _NodeError("min/max is NaN")
     lo = min(lo, hi)  # ONNX: min > max sets everything to max
-    return b.emit("act", b.value(x).length, FLOAT, [x], label, "Clip", attrs={"fn": "clip", "lo": lo, "hi": hi})
+    return b.emit("clip", b.value(x).length, FLOAT, [x], label, "Clip", attrs={"lo": lo, "hi": hi})
 
 
-def _h_neg(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operand:
-    x = _require_ref(b, args[0], FLOAT, "the input")
-    return b.emit("neg", b.value(x).length, FLOAT, [x], label, "Neg")
+def _h_unary(kind: str) -> Handler:
+    """A float -> float elementwise op of one run-time operand (Neg)."""
+
+    def h(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operand:
+        x = _require_ref(b, args[0], FLOAT, "the input")
+        return b.emit(kind, b.value(x).length, FLOAT, [x], label, node.op_type)
+
+    return h
 
 
 def _h_not(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operand:
@@ -412,7 +350,7 @@ _HANDLERS: dict[str, Handler] = {
     "GreaterOrEqual": _h_compare("ge"),
     "Where": _h_where,
     "Not": _h_not,
-    "Neg": _h_neg,
+    "Neg": _h_unary("neg"),
     "Tanh": _h_act("tanh"),
     "Sigmoid": _h_act("sigmoid"),
     "Relu": _h_act("relu"),
@@ -463,52 +401,78 @@ def _input_features(vi: onnx.ValueInfoProto) -> int:
     return int(dims[1].dim_value)
 
 
-def build_program(model: onnx.ModelProto) -> Program:
-    """Symbolically evaluate the graph into a Program (see the module docstring)."""
-    g = model.graph
-    opset = _default_opset(model)
-    if len(g.sparse_initializer):
-        raise CodegenError("sparse initializers are not supported")
-    in_vi, out_vi = _graph_io(model)
-    b = _Builder(opset)
-    env: dict[str, Operand] = {}
-    for t in g.initializer:
-        env[t.name] = Const(numpy_helper.to_array(t), f'initializer "{t.name}"')
-    env[in_vi.name] = b.new(_input_features(in_vi), FLOAT)
+def _where(node: onnx.NodeProto, label: str) -> str:
+    return f"op {node.op_type!r} in node {label!r}"
 
-    for index, node in enumerate(g.node):
+
+def fold_constants(model: onnx.ModelProto, runtime_input: str) -> tuple[dict[str, Const], list[tuple[onnx.NodeProto, str]]]:
+    """Constant folding: every tensor that does not depend on `runtime_input`, evaluated.
+
+    Returns the constants by tensor name (initializers and folded node outputs, with their origin for
+    the C comments) and the remaining run-time nodes in graph order with their labels. Refuses nodes that
+    no C can reproduce (custom domains, random ops, subgraphs) and graphs that are not sorted."""
+    consts: dict[str, Const] = {}
+    for t in model.graph.initializer:
+        consts[t.name] = Const(numpy_helper.to_array(t), f'initializer "{t.name}"')
+    runtime = {runtime_input}
+    nodes: list[tuple[onnx.NodeProto, str]] = []
+    opset = _default_opset(model)
+    for index, node in enumerate(model.graph.node):
         label = _node_label(node, index)
-        where = f"op {node.op_type!r} in node {label!r}"
+        where = _where(node, label)
         if node.domain not in ("", "ai.onnx"):
             raise CodegenError(f"unsupported {where}: custom domain {node.domain!r}")
         if node.op_type in _NONDETERMINISTIC:
             raise CodegenError(f"unsupported {where}: random ops cannot be compiled to deterministic C")
         if any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS) for a in node.attribute):
             raise CodegenError(f"unsupported {where}: control flow / subgraphs are not supported")
+        for name in node.input:
+            if name and name not in consts and name not in runtime:
+                raise CodegenError(f"{where} reads {name!r} before it is defined (graph not topologically sorted?)")
+        if any(name in runtime for name in node.input if name):
+            runtime.update(o for o in node.output if o)
+            nodes.append((node, label))
+            continue
+        try:
+            folded = _fold(node, [consts[name].array if name else None for name in node.input], opset)
+        except Exception as exc:
+            raise CodegenError(f"cannot constant-fold {where}: {type(exc).__name__}: {exc}") from None
+        for name, arr in zip(node.output, folded):
+            if name:
+                consts[name] = Const(arr, f'node "{label}" ({node.op_type})')
+    return consts, nodes
+
+
+def build_program(model: onnx.ModelProto) -> Program:
+    """Parse the graph into a Program: constants folded, every run-time node through its handler.
+    The IR passes (export/passes.py) run afterwards."""
+    g = model.graph
+    opset = _default_opset(model)
+    if len(g.sparse_initializer):
+        raise CodegenError("sparse initializers are not supported")
+    in_vi, out_vi = _graph_io(model)
+    b = _Builder(opset)
+    x = b.new(_input_features(in_vi), FLOAT)
+    consts, nodes = fold_constants(model, in_vi.name)
+    env: dict[str, Operand] = {**consts, in_vi.name: x}
+
+    for node, label in nodes:
+        where = _where(node, label)
         args: list[Operand | None] = []
         for name in node.input:
             if not name:
                 args.append(None)
             elif name in env:
                 args.append(env[name])
-            else:
+            else:  # an unused extra output of an earlier run-time node
                 raise CodegenError(f"{where} reads {name!r} before it is defined (graph not topologically sorted?)")
-        outputs = [o for o in node.output if o]
-        if all(a is None or isinstance(a, Const) for a in args):
-            try:
-                folded = _fold(node, [a.array if isinstance(a, Const) else None for a in args], opset)
-            except Exception as exc:
-                raise CodegenError(f"cannot constant-fold {where}: {type(exc).__name__}: {exc}") from None
-            for name, arr in zip(node.output, folded):
-                if name:
-                    env[name] = Const(arr, f'node "{label}" ({node.op_type})')
-            continue
         handler = _HANDLERS.get(node.op_type)
         if handler is None:
             raise CodegenError(
                 f"unsupported {where}: it depends on the model input and is not one of "
                 f"{', '.join(SUPPORTED_OPS)}"
             )
+        outputs = [o for o in node.output if o]
         if len(outputs) != 1 and node.op_type != "Dropout":
             raise CodegenError(f"unsupported {where}: {len(outputs)} outputs")
         try:
@@ -519,7 +483,7 @@ def build_program(model: onnx.ModelProto) -> Program:
     result = env.get(out_vi.name)
     if not isinstance(result, Ref) or b.value(result).kind != FLOAT:
         raise CodegenError(f"output {out_vi.name!r} must be a float tensor computed from the input {in_vi.name!r}")
-    prog = Program(
+    return Program(
         values=b.values,
         ops=b.ops,
         output=result.vid,
@@ -528,122 +492,4 @@ def build_program(model: onnx.ModelProto) -> Program:
         opset=opset,
         producer=f"{model.producer_name} {model.producer_version}".strip(),
         metadata={p.key: p.value for p in model.metadata_props},
-    )
-    _eliminate_dead(prog)
-    _fuse_bias(prog)
-    return prog
-
-
-# ---------------------------------------------------------------------------------------------
-# IR passes
-
-
-def _uses(prog: Program) -> dict[int, int]:
-    counts: dict[int, int] = {}
-    for op in prog.ops:
-        for a in op.args:
-            if isinstance(a, Ref):
-                counts[a.vid] = counts.get(a.vid, 0) + 1
-    counts[prog.output] = counts.get(prog.output, 0) + 1
-    return counts
-
-
-def _eliminate_dead(prog: Program) -> None:
-    live = {prog.output}
-    kept: list[Op] = []
-    for op in reversed(prog.ops):
-        if op.out in live:
-            kept.append(op)
-            live.update(a.vid for a in op.args if isinstance(a, Ref))
-    prog.ops = kept[::-1]
-
-
-def _fuse_bias(prog: Program) -> None:
-    """MatMul followed by Add(constant) becomes one dense op with a bias (the nn.Linear pattern)."""
-    producer = {op.out: op for op in prog.ops}
-    uses = _uses(prog)
-    kept: list[Op] = []
-    for op in prog.ops:
-        if op.kind == "binary" and op.attrs["fn"] == "add":
-            refs = [a for a in op.args if isinstance(a, Ref)]
-            consts = [a for a in op.args if isinstance(a, Const)]
-            if len(refs) == 1 and len(consts) == 1:
-                d = producer.get(refs[0].vid)
-                n = prog.values[op.out].length
-                if d is not None and d.kind == "dense" and d.bias is None and uses[d.out] == 1 \
-                        and prog.values[d.out].length == n and consts[0].array.size in (1, n):
-                    d.bias = np.broadcast_to(consts[0].array, (n,)).astype(np.float64)
-                    d.out = op.out
-                    d.node = f"{d.node} + {op.node}"
-                    d.op_type = f"{d.op_type}+Add"
-                    d.attrs["origin"] += f", bias {consts[0].origin}"
-                    if not np.isfinite(d.bias).all():
-                        raise CodegenError(f"non-finite bias in node {op.node!r} (Add)")
-                    continue
-        kept.append(op)
-    prog.ops = kept
-
-
-# ---------------------------------------------------------------------------------------------
-# metadata
-
-
-@dataclass
-class IOInfo:
-    inputs: list[dict[str, str]]
-    outputs: list[dict[str, str]]
-    limits: list[float] | None
-    envelope: dict[str, list[float]] | None
-
-
-def _json_meta(meta: dict[str, str], key: str) -> Any:
-    if key not in meta:
-        return None
-    try:
-        return json.loads(meta[key])
-    except json.JSONDecodeError as exc:
-        raise CodegenError(f"metadata {key} is not valid JSON: {exc}") from None
-
-
-def _names(meta: dict[str, str], key: str, n: int, default: str) -> list[dict[str, str]]:
-    val = _json_meta(meta, key)
-    if val is None:
-        return [{"name": f"{default}{i}", "unit": ""} for i in range(n)]
-    if not isinstance(val, list) or len(val) != n or not all(isinstance(v, dict) and "name" in v for v in val):
-        raise CodegenError(f"metadata {key} must be a JSON list of {n} {{\"name\", \"unit\"}} objects")
-    return [{"name": str(v["name"]), "unit": str(v.get("unit", ""))} for v in val]
-
-
-def _floats(val: Any, n: int, key: str) -> list[float]:
-    if not isinstance(val, list) or len(val) != n:
-        raise CodegenError(f"metadata {key} must hold {n} numbers")
-    try:
-        out = [float(v) for v in val]
-    except (TypeError, ValueError):
-        raise CodegenError(f"metadata {key} must hold {n} numbers") from None
-    if not all(math.isfinite(v) for v in out):
-        raise CodegenError(f"metadata {key} must hold finite numbers (use a large bound, not Infinity)")
-    return out
-
-
-def read_io_info(prog: Program) -> IOInfo:
-    """Names, units, limits and the validated input envelope from rpod.* metadata_props (all optional)."""
-    meta = prog.metadata
-    limits = _json_meta(meta, "rpod.output_limits")
-    env = _json_meta(meta, "rpod.envelope")
-    envelope = None
-    if env is not None:
-        if not isinstance(env, dict) or "lo" not in env or "hi" not in env:
-            raise CodegenError('metadata rpod.envelope must be a JSON object {"lo": [...], "hi": [...]}')
-        lo = _floats(env["lo"], prog.n_in, "rpod.envelope.lo")
-        hi = _floats(env["hi"], prog.n_in, "rpod.envelope.hi")
-        bad = [i for i in range(prog.n_in) if lo[i] > hi[i]]
-        if bad:
-            raise CodegenError(f"metadata rpod.envelope has lo > hi for inputs {bad}")
-        envelope = {"lo": lo, "hi": hi}
-    return IOInfo(
-        inputs=_names(meta, "rpod.inputs", prog.n_in, "in"),
-        outputs=_names(meta, "rpod.outputs", prog.n_out, "out"),
-        limits=None if limits is None else _floats(limits, prog.n_out, "rpod.output_limits"),
-        envelope=envelope,
     )
