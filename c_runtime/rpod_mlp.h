@@ -228,13 +228,18 @@ static inline int rpod_mlp_in_box_f(size_t n, const float *v, const float *lo, c
 
 /* ----------------------------------------------------------------- double */
 
+/** Saturate x to [lo, hi] (lo <= hi); NaN stays NaN (comparisons with NaN are false). */
 static inline double rpod_mlp_clamp_d(double x, double lo, double hi)
 {
     x = (x < lo) ? lo : x;
     return (x > hi) ? hi : x;
 }
 
-/** tanh for |x| <= RPOD_MLP_TANH_D_CLAMP (the caller clamps). */
+/**
+ * tanh for |x| <= RPOD_MLP_TANH_D_CLAMP (the caller clamps; see rpod_mlp_tanh_d).
+ * Kept apart from the clamp so that gcc -O2 if-converts and vectorises the loop
+ * (a constant arm in the same loop body makes it duplicate the code into branches).
+ */
 static inline double rpod_mlp_tanh_core_d(double x)
 {
     double a = (x < 0.0) ? -x : x;
@@ -272,10 +277,20 @@ static inline double rpod_mlp_tanh_d(double x)
     return rpod_mlp_tanh_core_d(rpod_mlp_clamp_d(x, -RPOD_MLP_TANH_D_CLAMP, RPOD_MLP_TANH_D_CLAMP));
 }
 
+/** Sigmoid from the same tanh: 1/(1 + e^-x) = 0.5 + 0.5 tanh(x/2). */
 static inline double rpod_mlp_sigmoid_d(double x)
 {
     return 0.5 + 0.5 * rpod_mlp_tanh_d(0.5 * x);
 }
+
+/*
+ * Dense layer y = b + x W, W stored [in][out], computed one input row at a time
+ * ("axpy" over the outputs; the compiler vectorises the inner loop, and four rows
+ * per pass cut the loads/stores of the accumulator by 4).  The summation order is
+ * always b + x0 w0 + x1 w1 + ... in sequence, whichever kernel handles a row, so
+ * results do not depend on the grouping.  The first pass starts from the bias
+ * (no separate copy, which compilers would turn into a memcpy call).
+ */
 
 /** acc[o] = b[o] + x * w[o] */
 static inline void rpod_mlp_bias_axpy_d(size_t n, double x, const double *restrict w, const double *restrict b,
@@ -320,7 +335,7 @@ static inline void rpod_mlp_axpy4_d(size_t n, const double *restrict x, const do
 
 /*
  * Activations: dst[i] = f(src[i]), in place when dst == src.  Clamp and tanh run in
- * separate loops so that both vectorise (see rpod_mlp_tanh_core_f).
+ * separate loops so that both vectorise (see rpod_mlp_tanh_core_d).
  */
 
 static inline void rpod_mlp_tanh_vec_d(size_t n, const double *src, double *dst)
@@ -377,7 +392,7 @@ static inline void rpod_mlp_clip_vec_d(size_t n, double lo, double hi, const dou
 
 /**
  * 1 if every v[i] is finite, else 0.  Only quiet comparisons (==, !=), so a NaN
- * raises no FE_INVALID even with doubleing-point traps enabled.
+ * raises no FE_INVALID even with floating-point traps enabled.
  */
 static inline int rpod_mlp_all_finite_d(size_t n, const double *v)
 {

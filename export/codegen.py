@@ -34,7 +34,7 @@ import jinja2
 
 from rpod import __version__
 
-from . import metadata, passes
+from . import kernels, metadata, passes
 from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
 from .ir import CodegenError, Program, Ref
 from .metadata import IOInfo, MetadataError
@@ -46,7 +46,7 @@ __all__ = ["CodegenError", "generate", "GENERATOR_NAME"]
 GENERATOR_NAME = "rpod codegen"
 _TEMPLATES = Path(__file__).resolve().parent / "templates"
 _C_RUNTIME = Path(__file__).resolve().parent.parent / "c_runtime"
-_RUNTIME_FILES = ("rpod_mlp.h", "bench_main.c")  # copied verbatim; README.md too (see _render)
+_RUNTIME_FILES = ("bench_main.c", "README.md")  # copied verbatim; rpod_mlp.h is rendered (kernels.py)
 _RESERVED_PREFIXES = ("rpod_mlp", "bench_main", "bench_policy")
 _STATUS = (
     ("OK", 0, "Valid action, input inside the validated envelope (or no envelope known)."),
@@ -146,7 +146,8 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
         "bench_policy.h": env.get_template("bench_policy.h.j2").render(ctx).encode(),
         "Makefile": env.get_template("Makefile.j2").render(ctx).encode(),
     }
-    for name in _RUNTIME_FILES + ("README.md",):
+    files["rpod_mlp.h"] = kernels.render().encode()
+    for name in _RUNTIME_FILES:
         src = _C_RUNTIME / name
         if not src.is_file():
             raise CodegenError(f"c_runtime file missing: {src} (broken installation?)")
@@ -169,8 +170,8 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
         "layers": layers,
         "ops": _op_list(prog),
         "metadata": dict(sorted(prog.metadata.items())),
-        "tanh": {"method": "expm1 Taylor series + doubling, branch-free", "max_abs_err":
-                 1.0e-7 if prec.name == "float" else 3.0e-16},
+        "tanh": {"method": "expm1 Taylor series + doubling, branch-free",
+                 "max_abs_err": kernels.TANH[prec.name].max_err},
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
     files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()

@@ -135,6 +135,18 @@ def test_tanh_double_error_bound(tmp_path):
     assert np.abs(_call(lib.tanh_d, dense) - np.tanh(dense)).max() <= 3.0e-16 + 2.3e-16
 
 
+def test_kernels_header_is_rendered_from_one_template(policy):
+    """c_runtime/rpod_mlp.h (included by the tools, fuzz and target builds) and every generated copy are
+    the rendering of templates/rpod_mlp.h.j2; float and double kernels are the same functions."""
+    text = cg.kernels.render()
+    assert (RUNTIME / "rpod_mlp.h").read_text() == text, "run: python -m rpod.export.kernels --write"
+    assert (policy["dir"] / "rpod_mlp.h").read_text() == text
+    fns = re.findall(r"^static inline \w+ (rpod_mlp_\w+)_([fd])\(", text, re.M)
+    by_prec = {s: [name for name, t in fns if t == s] for s in "fd"}
+    assert by_prec["f"] == by_prec["d"] and len(by_prec["f"]) == 15
+    assert "doubleing" not in text
+
+
 # ---------------------------------------------------------------------------------------------
 # the policy-shaped model
 
