@@ -461,6 +461,44 @@ def test_deterministic_output(policy, tmp_path):
                                     "Makefile", "README.md", "manifest.json"])
 
 
+# sha256 of the generated <prefix>.c and <prefix>.h (prefix "net", the ONNX file's own sha256 replaced by
+# "<onnx sha256>" so that onnx's serialisation does not matter), recorded with the generator of main before
+# it became parse -> IR -> passes -> emitter (issue 8). A refactor of the generator must keep them; change
+# them only together with a deliberate change of the generated C, and say so in the commit.
+GOLDEN_SHA256 = {
+    ("policy", "float"): ("0775241f4e111ecde3f35b4fb48d94502d7d400d8947b43de23d9edc9b7d4f7a",
+                          "21e85e70575c28d62352c83e67fef75dec1a49a9a6a48b6b3c61b21e2064dc96"),
+    ("policy", "double"): ("1cf5481d3e673a19281482dc90ca95cf15cd951252e4ce125d90cfd89d3db036",
+                           "6c494a85f5aeb7962e490f0bc3f3d771c094ef6dbd66cdc13a0028b56b4dc251"),
+    ("misc", "float"): ("f86fe20355fe9fadb9bba08d6dccc25897e11c9dd65ced9c639691f6c487c514",
+                        "cf3a4c03998815cf7d7ebd0c2d44e784577918239d90e449860672957dfcab89"),
+    ("misc", "double"): ("335ba947241208a6f8ac37f2ae2b4d9ffdad3f2c4a43a1293f8146619c361d86",
+                         "1ea26ca286e1911242cc96c2f6cad7e2f47e2e40afc6267e500860bdd06bb426"),
+    ("cast_flip", "float"): ("b71902375d6b3656cb0659b387f0504fedef5befa6752fb3c80c36b1e300a579",
+                             "136050fbee71a58231318d95ba0e5f57e71572240979d6c5388bcabc0a657c48"),
+    ("cast_flip", "double"): ("814e5d88202593ebaa5368a656d17c27f6f61e840c45a1c196bf109a6c1620b7",
+                              "4ed8a474d6cc980ca21dfe6171591568929c6ef64c732d0b9e0b84cdd47b2e0f"),
+    ("relu_sigmoid", "float"): ("bde54b77329b8bacf3b39a102b1b729ee9035341f7481323acfaff4c2e632b93",
+                                "5612c3bd6e27e19c6d0cb8fbd1dcdf2daf214b25f79450a225e279adce407e0b"),
+    ("relu_sigmoid", "double"): ("f775ec7f75d5560d0010430201fc3a3e1fee0331b882fc154a64d3e895066f4b",
+                                 "6214cbe0e18b17a01870ac66dfbedcf0d710a4ea6375c409f27f4b18d7c90974"),
+}
+
+
+@pytest.mark.parametrize("name, precision", sorted(GOLDEN_SHA256))
+def test_generated_c_matches_golden_digest(tmp_path, name, precision):
+    import hashlib
+
+    model = {"policy": lambda: H.policy_model(seed=0), "misc": H.misc_model, "cast_flip": H.cast_flip_model,
+             "relu_sigmoid": H.relu_sigmoid_model}[name]()
+    onnx_path = H.save(model, tmp_path / "m.onnx")
+    cg.generate(onnx_path, tmp_path / "c", prefix="net", precision=precision)
+    sha = hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    got = tuple(hashlib.sha256((tmp_path / "c" / f).read_bytes().replace(sha.encode(), b"<onnx sha256>")).hexdigest()
+                for f in ("net.c", "net.h"))
+    assert got == GOLDEN_SHA256[(name, precision)]
+
+
 def test_manifest_and_header(policy):
     import hashlib
 
