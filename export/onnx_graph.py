@@ -271,7 +271,7 @@ def _h_clip(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operan
 
 
 def _h_unary(kind: str) -> Handler:
-    """A float -> float elementwise op of one run-time operand (Neg)."""
+    """A float -> float elementwise op of one run-time operand (Neg, Abs)."""
 
     def h(b: _Builder, node: onnx.NodeProto, label: str, args: list) -> Operand:
         x = _require_ref(b, args[0], FLOAT, "the input")
@@ -351,6 +351,7 @@ _HANDLERS: dict[str, Handler] = {
     "Where": _h_where,
     "Not": _h_not,
     "Neg": _h_unary("neg"),
+    "Abs": _h_unary("abs"),
     "Tanh": _h_act("tanh"),
     "Sigmoid": _h_act("sigmoid"),
     "Relu": _h_act("relu"),

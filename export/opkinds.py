@@ -59,6 +59,8 @@ KINDS: dict[str, Kind] = {
     "clip": Kind("act", "clip", kernel="clip_vec", params=("lo", "hi"), keeps_finite=True, span="input"),
     # elementwise, inline (length-1 operands broadcast)
     "neg": Kind("neg", expr="-{0}"),
+    # |x| without libm: 0 - x turns -0 into +0, so bit-exact fabs for every non-NaN x; NaN stays NaN
+    "abs": Kind("abs", expr="({0} <= {zero}) ? ({zero} - {0}) : {0}", keeps_finite=True),
     "add": Kind("binary", "add", expr="{0} + {1}"),
     "sub": Kind("binary", "sub", expr="{0} - {1}"),
     "mul": Kind("binary", "mul", expr="{0} * {1}"),

@@ -236,6 +236,33 @@ def misc_model(seed: int = 3) -> onnx.ModelProto:
     return _model(nodes, inits, 6, 5)
 
 
+def abs_model(seed: int = 7) -> onnx.ModelProto:
+    """Abs three ways: on the input, on a dense output and on a Sub result (which may overflow):
+    |x| -> MatMul+Add 6->12 -> Abs -> Gemm 12->8 -> Sub(constant) -> Abs -> Gemm 8->3 -> Tanh."""
+    rng = np.random.default_rng(seed)
+    inits = [_init("W0", rng.normal(0, 0.5, (6, 12))), _init("b0", rng.normal(0, 0.5, 12)),
+             _init("W1", rng.normal(0, 0.4, (8, 12))), _init("b1", rng.normal(0, 0.3, 8)),
+             _init("off", rng.normal(0, 1, 8)),
+             _init("W2", rng.normal(0, 0.3, (3, 8))), _init("b2", rng.normal(0, 0.3, 3))]
+    nodes = [
+        helper.make_node("Abs", ["x"], ["ax"], name="abs_in"),
+        helper.make_node("MatMul", ["ax", "W0"], ["m0"], name="fc0/MatMul"),
+        helper.make_node("Add", ["m0", "b0"], ["h0"], name="fc0/Add"),
+        helper.make_node("Abs", ["h0"], ["a0"], name="abs_dense"),
+        helper.make_node("Gemm", ["a0", "W1", "b1"], ["g1"], name="fc1", transB=1),
+        helper.make_node("Sub", ["g1", "off"], ["s1"], name="shift"),
+        helper.make_node("Abs", ["s1"], ["a1"], name="abs_shifted"),
+        helper.make_node("Gemm", ["a1", "W2", "b2"], ["g2"], name="fc2", transB=1),
+        helper.make_node("Tanh", ["g2"], ["y"], name="tanh"),
+    ]
+    return _model(nodes, inits, 6, 3)
+
+
+def abs_only_model(n: int = 16) -> onnx.ModelProto:
+    """y = |x|, nothing else (the C's |x| against numpy's bit for bit)."""
+    return _model([helper.make_node("Abs", ["x"], ["y"], name="abs")], [], n, n)
+
+
 def unsupported_model(op: str) -> onnx.ModelProto:
     """An MLP with one unsupported op (Softmax or Conv) in the run-time path."""
     rng = np.random.default_rng(4)

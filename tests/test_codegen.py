@@ -365,6 +365,59 @@ def test_arithmetic_flip_with_cast_and_broadcast(tmp_path):
     assert np.array_equal(step(x)[0], step(xm)[0])
 
 
+@pytest.mark.parametrize("precision", ["float", "double"])
+def test_abs_matches_onnxruntime(tmp_path, precision):
+    onnx_path = H.save(H.abs_model(), tmp_path / "abs.onnx")
+    man = cg.generate(onnx_path, tmp_path / "c", prefix="net", precision=precision)
+    step = H.load_step(H.compile_so(tmp_path / "c", prefix="net", precision=precision), precision)
+    rng = np.random.default_rng(26)
+    x = np.concatenate([rng.normal(0, 1, (3000, 6)), rng.normal(0, 10, (1000, 6)), -np.abs(rng.normal(0, 1, (500, 6)))])
+    x = x.astype(np.float32).astype(np.float64)
+    ref = H.ort_run(onnx_path, x)
+    y, st = step(x, 3)
+    assert np.all(st == 0)
+    assert np.abs(y - ref).max() <= 1e-5 and np.std(ref) > 0.1
+    assert np.array_equal(step(-x, 3)[0], y)  # |x| on the input: the sign of x cannot matter
+    assert [o["kind"] for o in man["ops"]].count("abs") == 3 and {o["onnx_op"] for o in man["ops"]} >= {"Abs"}
+    assert [l["activation"] for l in man["layers"]] == ["linear", "linear", "tanh"]
+    # huge finite inputs overflow the first layer: an error with zeroed outputs, never NaN
+    big = np.finfo(np.float32).max if precision == "float" else 1e308
+    y, st = step(np.array([[big, -big, big, -big, big, -big]]), 3)
+    assert list(st) == [-2] and np.all(y == 0.0)
+
+
+@pytest.mark.parametrize("precision", ["float", "double"])
+def test_abs_is_bit_exact_and_keeps_values_finite(tmp_path, precision):
+    dt = np.float32 if precision == "float" else np.float64
+    fi = np.finfo(dt)
+    onnx_path = H.save(H.abs_only_model(16), tmp_path / "abs.onnx")
+    cg.generate(onnx_path, tmp_path / "c", prefix="net", precision=precision)
+    step = H.load_step(H.compile_so(tmp_path / "c", prefix="net", precision=precision), precision)
+    x = np.array([[-0.0, 0.0, -1.5, 1.5, fi.max, -fi.max, fi.tiny, -fi.tiny, fi.smallest_subnormal,
+                   -fi.smallest_subnormal, -1e-30, 3.25e20, -7.0, 7.0, np.nextafter(dt(-1), dt(0)), -123.456]], dt)
+    y, st = step(x.astype(np.float64), 16)
+    assert list(st) == [0]
+    assert np.array_equal(y.astype(dt).view(np.uint8), np.abs(x).view(np.uint8))  # +0 for -0 too
+    assert np.array_equal(y, H.ort_run(onnx_path, x) if precision == "float" else np.abs(x).astype(np.float64))
+    y, st = step(np.array([[np.nan] + [1.0] * 15, [-np.inf] + [1.0] * 15]), 16)
+    assert list(st) == [-1, -1] and np.all(y == 0.0)
+
+
+def test_abs_lets_the_finiteness_pass_skip_rechecks(tmp_path):
+    """keeps_finite of Abs: the dense layers after |input| and after |dense output| do not re-check their
+    input; the one after |x - c| does (a Sub may overflow)."""
+    onnx_path = H.save(H.abs_model(), tmp_path / "abs.onnx")
+    cg.generate(onnx_path, tmp_path / "c", prefix="net")
+    src = (tmp_path / "c" / "net.c").read_text()
+    body = src[src.index("int32_t net_step("):]
+    checks = re.findall(r"rpod_mlp_all_finite_f\((\d+)u, (\w+)\)", body)
+    n = [int(k) for k, _ in checks]
+    assert n.count(6) == 1, "only the entry check of the input (6 values)"
+    assert n.count(12) == 1, "the first dense output, not again as the input of the second layer"
+    assert n.count(8) == 2, "the second dense output, and again after Sub + Abs"
+    assert n.count(3) == 2, "the last dense output and the final output check"
+
+
 def test_torch_exported_policy(tmp_path):
     onnx_path = tmp_path / "torch.onnx"
     H.torch_policy_onnx(onnx_path)
