@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ir import BOOL, CodegenError, Const, Op, Operand, Program, Ref
+from .ir import BOOL, FLOAT, CodegenError, Const, Op, Operand, Program, Ref
 from .opkinds import KINDS
 from .passes import Analysis
 
@@ -76,7 +76,7 @@ class Emitter:
 
     def __init__(self, prog: Program, analysis: Analysis, prec: Prec) -> None:
         self.prog = prog
-        self.a = analysis
+        self.analysis = analysis
         self.plan = analysis.plan
         self.p = prec
         self.arrays: list[str] = []
@@ -146,7 +146,7 @@ class Emitter:
         if isinstance(a, Ref):
             idx = "0" if self.prog.values[a.vid].length == 1 else "i"
             return f"{self.plan.buf[a.vid]}[{idx}]"
-        kind = BOOL if a.array.dtype == np.bool_ else "float"
+        kind = BOOL if a.array.dtype == np.bool_ else FLOAT
         if a.array.size == 1:
             if kind == BOOL:
                 return "1u" if bool(a.array[0]) else "0u"
@@ -163,7 +163,7 @@ class Emitter:
         w, bias = self._dense_arrays(j, op)
         s = self.p.sfx
         self.body.append(f"    /* Dense {j}: {op.op_type} \"{comment(op.node)}\", {n_in} -> {n_out} */")
-        if x.vid not in self.a.finite:
+        if x.vid not in self.analysis.finite:
             self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_in}u, {xb});")
         groups = n_in // 4
         if groups:

@@ -77,7 +77,8 @@ def render() -> str:
         autoescape=False,
     )
     env.filters["col"] = lambda s: str(s).ljust(_COMMENT_COLUMN)
-    return env.get_template(TEMPLATE.name).render(precisions=[_precision_context(PRECISIONS[n]) for n in ("float", "double")])
+    precisions = [_precision_context(PRECISIONS[name]) for name in ("float", "double")]
+    return env.get_template(TEMPLATE.name).render(precisions=precisions)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,6 @@
 """Parse an ONNX feed-forward network into the per-sample IR of export/ir.py.
 
-Two steps, node by node in the (required) topological order of the graph:
+Two steps, each walking the nodes in the (required) topological order of the graph:
 
 1. constant folding (`fold_constants`): a node whose inputs are all constant (initializers,
    Constant nodes, results of folded nodes) is evaluated with the ONNX reference evaluator;
@@ -406,7 +406,8 @@ def _where(node: onnx.NodeProto, label: str) -> str:
     return f"op {node.op_type!r} in node {label!r}"
 
 
-def fold_constants(model: onnx.ModelProto, runtime_input: str) -> tuple[dict[str, Const], list[tuple[onnx.NodeProto, str]]]:
+def fold_constants(model: onnx.ModelProto,
+                   runtime_input: str) -> tuple[dict[str, Const], list[tuple[onnx.NodeProto, str]]]:
     """Constant folding: every tensor that does not depend on `runtime_input`, evaluated.
 
     Returns the constants by tensor name (initializers and folded node outputs, with their origin for
