@@ -20,10 +20,9 @@ import numpy as np
 
 from rpod.config import Scenario
 from rpod.errors import InputError
+from rpod.export.metadata import TOLERANCE_FRACTION
 from rpod.initial import initial_states
 from rpod.montecarlo import MCResult, simulate, visited_states
-
-TOLERANCE_FRACTION = 1e-5  # of each actuator limit, per output
 
 
 # ------------------------------------------------------------------------------------------ states

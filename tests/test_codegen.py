@@ -135,6 +135,18 @@ def test_tanh_double_error_bound(tmp_path):
     assert np.abs(_call(lib.tanh_d, dense) - np.tanh(dense)).max() <= 3.0e-16 + 2.3e-16
 
 
+def test_kernels_header_is_rendered_from_one_template(policy):
+    """c_runtime/rpod_mlp.h (included by the tools, fuzz and target builds) and every generated copy are
+    the rendering of templates/rpod_mlp.h.j2; float and double kernels are the same functions."""
+    text = cg.kernels.render()
+    assert (RUNTIME / "rpod_mlp.h").read_text() == text, "run: python -m rpod.export.kernels --write"
+    assert (policy["dir"] / "rpod_mlp.h").read_text() == text
+    fns = re.findall(r"^static inline \w+ (rpod_mlp_\w+)_([fd])\(", text, re.M)
+    by_prec = {s: [name for name, t in fns if t == s] for s in "fd"}
+    assert by_prec["f"] == by_prec["d"] and len(by_prec["f"]) == 15
+    assert "doubleing" not in text
+
+
 # ---------------------------------------------------------------------------------------------
 # the policy-shaped model
 
@@ -353,6 +365,59 @@ def test_arithmetic_flip_with_cast_and_broadcast(tmp_path):
     assert np.array_equal(step(x)[0], step(xm)[0])
 
 
+@pytest.mark.parametrize("precision", ["float", "double"])
+def test_abs_matches_onnxruntime(tmp_path, precision):
+    onnx_path = H.save(H.abs_model(), tmp_path / "abs.onnx")
+    man = cg.generate(onnx_path, tmp_path / "c", prefix="net", precision=precision)
+    step = H.load_step(H.compile_so(tmp_path / "c", prefix="net", precision=precision), precision)
+    rng = np.random.default_rng(26)
+    x = np.concatenate([rng.normal(0, 1, (3000, 6)), rng.normal(0, 10, (1000, 6)), -np.abs(rng.normal(0, 1, (500, 6)))])
+    x = x.astype(np.float32).astype(np.float64)
+    ref = H.ort_run(onnx_path, x)
+    y, st = step(x, 3)
+    assert np.all(st == 0)
+    assert np.abs(y - ref).max() <= 1e-5 and np.std(ref) > 0.1
+    assert np.array_equal(step(-x, 3)[0], y)  # |x| on the input: the sign of x cannot matter
+    assert [o["kind"] for o in man["ops"]].count("abs") == 3 and {o["onnx_op"] for o in man["ops"]} >= {"Abs"}
+    assert [l["activation"] for l in man["layers"]] == ["linear", "linear", "tanh"]
+    # huge finite inputs overflow the first layer: an error with zeroed outputs, never NaN
+    big = np.finfo(np.float32).max if precision == "float" else 1e308
+    y, st = step(np.array([[big, -big, big, -big, big, -big]]), 3)
+    assert list(st) == [-2] and np.all(y == 0.0)
+
+
+@pytest.mark.parametrize("precision", ["float", "double"])
+def test_abs_is_bit_exact_and_keeps_values_finite(tmp_path, precision):
+    dt = np.float32 if precision == "float" else np.float64
+    fi = np.finfo(dt)
+    onnx_path = H.save(H.abs_only_model(16), tmp_path / "abs.onnx")
+    cg.generate(onnx_path, tmp_path / "c", prefix="net", precision=precision)
+    step = H.load_step(H.compile_so(tmp_path / "c", prefix="net", precision=precision), precision)
+    x = np.array([[-0.0, 0.0, -1.5, 1.5, fi.max, -fi.max, fi.tiny, -fi.tiny, fi.smallest_subnormal,
+                   -fi.smallest_subnormal, -1e-30, 3.25e20, -7.0, 7.0, np.nextafter(dt(-1), dt(0)), -123.456]], dt)
+    y, st = step(x.astype(np.float64), 16)
+    assert list(st) == [0]
+    assert np.array_equal(y.astype(dt).view(np.uint8), np.abs(x).view(np.uint8))  # +0 for -0 too
+    assert np.array_equal(y, H.ort_run(onnx_path, x) if precision == "float" else np.abs(x).astype(np.float64))
+    y, st = step(np.array([[np.nan] + [1.0] * 15, [-np.inf] + [1.0] * 15]), 16)
+    assert list(st) == [-1, -1] and np.all(y == 0.0)
+
+
+def test_abs_lets_the_finiteness_pass_skip_rechecks(tmp_path):
+    """keeps_finite of Abs: the dense layers after |input| and after |dense output| do not re-check their
+    input; the one after |x - c| does (a Sub may overflow)."""
+    onnx_path = H.save(H.abs_model(), tmp_path / "abs.onnx")
+    cg.generate(onnx_path, tmp_path / "c", prefix="net")
+    src = (tmp_path / "c" / "net.c").read_text()
+    body = src[src.index("int32_t net_step("):]
+    checks = re.findall(r"rpod_mlp_all_finite_f\((\d+)u, (\w+)\)", body)
+    n = [int(k) for k, _ in checks]
+    assert n.count(6) == 1, "only the entry check of the input (6 values)"
+    assert n.count(12) == 1, "the first dense output, not again as the input of the second layer"
+    assert n.count(8) == 2, "the second dense output, and again after Sub + Abs"
+    assert n.count(3) == 2, "the last dense output and the final output check"
+
+
 def test_torch_exported_policy(tmp_path):
     onnx_path = tmp_path / "torch.onnx"
     H.torch_policy_onnx(onnx_path)
@@ -448,6 +513,44 @@ def test_deterministic_output(policy, tmp_path):
     assert {p.name: p.read_bytes() for p in (tmp_path / "again").iterdir()} == first
     assert sorted(first) == sorted(["rpod_policy.h", "rpod_policy.c", "rpod_mlp.h", "bench_main.c", "bench_policy.h",
                                     "Makefile", "README.md", "manifest.json"])
+
+
+# sha256 of the generated <prefix>.c and <prefix>.h (prefix "net", the ONNX file's own sha256 replaced by
+# "<onnx sha256>" so that onnx's serialisation does not matter), recorded with the generator of main before
+# it became parse -> IR -> passes -> emitter (issue 8). A refactor of the generator must keep them; change
+# them only together with a deliberate change of the generated C, and say so in the commit.
+GOLDEN_SHA256 = {
+    ("policy", "float"): ("0775241f4e111ecde3f35b4fb48d94502d7d400d8947b43de23d9edc9b7d4f7a",
+                          "21e85e70575c28d62352c83e67fef75dec1a49a9a6a48b6b3c61b21e2064dc96"),
+    ("policy", "double"): ("1cf5481d3e673a19281482dc90ca95cf15cd951252e4ce125d90cfd89d3db036",
+                           "6c494a85f5aeb7962e490f0bc3f3d771c094ef6dbd66cdc13a0028b56b4dc251"),
+    ("misc", "float"): ("f86fe20355fe9fadb9bba08d6dccc25897e11c9dd65ced9c639691f6c487c514",
+                        "cf3a4c03998815cf7d7ebd0c2d44e784577918239d90e449860672957dfcab89"),
+    ("misc", "double"): ("335ba947241208a6f8ac37f2ae2b4d9ffdad3f2c4a43a1293f8146619c361d86",
+                         "1ea26ca286e1911242cc96c2f6cad7e2f47e2e40afc6267e500860bdd06bb426"),
+    ("cast_flip", "float"): ("b71902375d6b3656cb0659b387f0504fedef5befa6752fb3c80c36b1e300a579",
+                             "136050fbee71a58231318d95ba0e5f57e71572240979d6c5388bcabc0a657c48"),
+    ("cast_flip", "double"): ("814e5d88202593ebaa5368a656d17c27f6f61e840c45a1c196bf109a6c1620b7",
+                              "4ed8a474d6cc980ca21dfe6171591568929c6ef64c732d0b9e0b84cdd47b2e0f"),
+    ("relu_sigmoid", "float"): ("bde54b77329b8bacf3b39a102b1b729ee9035341f7481323acfaff4c2e632b93",
+                                "5612c3bd6e27e19c6d0cb8fbd1dcdf2daf214b25f79450a225e279adce407e0b"),
+    ("relu_sigmoid", "double"): ("f775ec7f75d5560d0010430201fc3a3e1fee0331b882fc154a64d3e895066f4b",
+                                 "6214cbe0e18b17a01870ac66dfbedcf0d710a4ea6375c409f27f4b18d7c90974"),
+}
+
+
+@pytest.mark.parametrize("name, precision", sorted(GOLDEN_SHA256))
+def test_generated_c_matches_golden_digest(tmp_path, name, precision):
+    import hashlib
+
+    model = {"policy": lambda: H.policy_model(seed=0), "misc": H.misc_model, "cast_flip": H.cast_flip_model,
+             "relu_sigmoid": H.relu_sigmoid_model}[name]()
+    onnx_path = H.save(model, tmp_path / "m.onnx")
+    cg.generate(onnx_path, tmp_path / "c", prefix="net", precision=precision)
+    sha = hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    got = tuple(hashlib.sha256((tmp_path / "c" / f).read_bytes().replace(sha.encode(), b"<onnx sha256>")).hexdigest()
+                for f in ("net.c", "net.h"))
+    assert got == GOLDEN_SHA256[(name, precision)]
 
 
 def test_manifest_and_header(policy):
