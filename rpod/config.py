@@ -21,8 +21,10 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "apollo.toml"
 
-# Sections that describe how a controller is made, not the scenario itself: they are not hashed.
-_NON_SCENARIO_SECTIONS = ("train", "baseline")
+# Sections that describe how a controller is made or scored, not the plant it flies: they are not hashed, so
+# a policy file still loads when they change ([constraints] scores runs and shapes the training reward, the
+# way [train] shapes training).
+_NON_SCENARIO_SECTIONS = ("train", "baseline", "constraints")
 
 
 class ConfigError(ValueError):
@@ -86,6 +88,12 @@ class _Reader:
             raise ConfigError(f"'{self._key(key)}' must be >= 0 in every component, got {val!r}")
         return _ro(arr)
 
+    def only(self, known: tuple[str, ...]) -> None:
+        """Refuse keys this table does not define (a typo would otherwise silently keep a default)."""
+        unknown = sorted(set(self.table) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown key '{self._key(unknown[0])}' (known: {', '.join(known)})")
+
     def mat3(self, key: str) -> np.ndarray:
         val = self.raw(key)
         ok = isinstance(val, list) and len(val) == 3 and all(isinstance(r, list) and len(r) == 3 for r in val)
@@ -102,6 +110,76 @@ class Range:
     v_m_s: float
     euler_deg: float
     omega_deg_s: float
+
+
+@dataclass(frozen=True)
+class Penalty:
+    """Reward penalty of one constraint: weight * max(0, (band - h) / band)^2 per step (band in h's units)."""
+
+    weight: float
+    band: float
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """Path constraints ([constraints]; rpod.constraints evaluates them). Angles in degrees, SI otherwise."""
+
+    speed_v0: float             # m/s
+    speed_k: float              # 1/s
+    corridor_range: float       # m
+    corridor_half_angle_deg: float
+    corridor_radius_at_port: float  # m
+    fov_range: float            # m
+    fov_min_range: float        # m
+    fov_half_angle_deg: float
+    plume_range: float          # m
+    plume_max_force: float      # N
+    penalty: dict[str, Penalty]  # by constraint name (speed, corridor, fov, plume)
+
+    @property
+    def any_penalty(self) -> bool:
+        return any(p.weight > 0 for p in self.penalty.values())
+
+
+_CONSTRAINT_KEYS = {  # sub-table -> (geometry keys, unit suffix of its penalty band)
+    "speed": (("v0_m_s", "k_1_s"), "m_s"),
+    "corridor": (("range_m", "half_angle_deg", "radius_at_port_m"), "m"),
+    "fov": (("range_m", "min_range_m", "half_angle_deg"), "deg"),
+    "plume": (("range_m", "max_force_N"), "N"),
+}
+
+
+def _constraints(top: _Reader) -> Constraints | None:
+    """Parse [constraints]; a file without the table (a pre-issue-12 config) has no path constraints."""
+    if "constraints" not in top.table:
+        return None
+    cs = top.sub("constraints")
+    cs.only(tuple(_CONSTRAINT_KEYS))
+    vals: dict[str, float] = {}
+    penalty: dict[str, Penalty] = {}
+    for name, (keys, band_unit) in _CONSTRAINT_KEYS.items():
+        r = cs.sub(name)
+        band_key = f"penalty_band_{band_unit}"
+        r.only(keys + ("penalty_weight", band_key))
+        for k in keys:
+            vals[f"{name}.{k}"] = r.num(k, positive=k != "min_range_m", nonneg=True)
+        penalty[name] = Penalty(r.num("penalty_weight", nonneg=True), r.num(band_key, positive=True))
+    for name in ("corridor", "fov"):
+        if not vals[f"{name}.half_angle_deg"] < 90.0:
+            raise ConfigError(f"'constraints.{name}.half_angle_deg' must be in (0, 90), "
+                              f"got {vals[f'{name}.half_angle_deg']}")
+    if not vals["fov.min_range_m"] < vals["fov.range_m"]:
+        raise ConfigError(f"'constraints.fov.min_range_m' must be < 'constraints.fov.range_m', "
+                          f"got {vals['fov.min_range_m']} >= {vals['fov.range_m']}")
+    return Constraints(
+        speed_v0=vals["speed.v0_m_s"], speed_k=vals["speed.k_1_s"],
+        corridor_range=vals["corridor.range_m"], corridor_half_angle_deg=vals["corridor.half_angle_deg"],
+        corridor_radius_at_port=vals["corridor.radius_at_port_m"],
+        fov_range=vals["fov.range_m"], fov_min_range=vals["fov.min_range_m"],
+        fov_half_angle_deg=vals["fov.half_angle_deg"],
+        plume_range=vals["plume.range_m"], plume_max_force=vals["plume.max_force_N"],
+        penalty=penalty,
+    )
 
 
 @dataclass(frozen=True, eq=False)  # identity hash: usable as a cache key
@@ -158,6 +236,8 @@ class Scenario:
     lqr_q_vel: np.ndarray
     lqr_r_acc: np.ndarray
     lqr_design_time_s: float
+    # path constraints (None: the file has no [constraints] table)
+    constraints: Constraints | None
     # sections consumed by controller-specific code, kept raw
     baseline: dict = field(repr=False)
     train: dict = field(repr=False)
@@ -193,6 +273,19 @@ class Scenario:
         from rpod.rotations import quat_to_matrix
 
         return _ro(self.port_target - quat_to_matrix(self.q_des) @ self.port_body)
+
+    @cached_property
+    def chaser_axis_body(self) -> np.ndarray:
+        """Unit chaser docking axis in B: from the CoM towards the port (r_c / |r_c|)."""
+        return _ro(self.port_body / np.linalg.norm(self.port_body))
+
+    @cached_property
+    def target_axis(self) -> np.ndarray:
+        """Unit docking axis out of the target port, in I: docked, the chaser axis faces it, -R(q_des) r_c/|r_c|.
+        The approach direction (chaser towards target) is its negative."""
+        from rpod.rotations import quat_to_matrix
+
+        return _ro(-(quat_to_matrix(self.q_des) @ self.chaser_axis_body))
 
     @property
     def test_steps(self) -> int:
@@ -263,6 +356,10 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
         if not g < 1:
             raise ConfigError(f"'reward.{key}' must be in (0, 1), got {g}")
 
+    if not np.linalg.norm(ch.vec("port_body_m", 3)) > 0:
+        raise ConfigError("'chaser.port_body_m' must not be the centre of mass (it defines the docking axis)")
+    constraints = _constraints(top)
+
     baseline = table.get("baseline", {})
     train = table.get("train", {})
     if not isinstance(baseline, dict) or not isinstance(train, dict):
@@ -309,6 +406,7 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
         lqr_q_vel=lq.vec("q_vel", 3, nonneg=True),
         lqr_r_acc=lq.vec("r_acc", 3, positive=True),
         lqr_design_time_s=lq.num("design_time_s", positive=True),
+        constraints=constraints,
         baseline=baseline,
         train=train,
         table=table,

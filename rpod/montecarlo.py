@@ -6,13 +6,15 @@ the plant saturates what it is given. Each run ends when it docks or at the time
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from rpod.config import Scenario
+from rpod.constraints import NAMES as CONSTRAINTS
+from rpod.constraints import summarize_margins, trajectory_margins
 from rpod.fileio import atomic_output
 from rpod.plant import collided, docked, port_state, saturate, step
 from rpod.rotations import angle_deg, attitude_error
@@ -28,6 +30,9 @@ class MCResult:
     docked: np.ndarray      # (runs,) bool
     collided: np.ndarray    # (runs,) bool: the port entered the collision box at some step
     dt: float
+    # path-constraint margins per step (rpod.constraints; empty if the scenario has no [constraints]):
+    # state constraints (runs, T+1), plume (runs, T); NaN after a run ended, +inf where not active
+    margins: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def final_states(self) -> np.ndarray:
@@ -73,7 +78,8 @@ def simulate(controller: Controller, x0: np.ndarray, scenario: Scenario, max_tim
             bar.set_postfix(docked=int(is_docked.sum()), refresh=False)
     if bar is not None:
         bar.close()
-    return MCResult(states, actions, lengths, is_docked, hit, scenario.dt)
+    margins = trajectory_margins(states, actions, scenario) if scenario.constraints is not None else {}
+    return MCResult(states, actions, lengths, is_docked, hit, scenario.dt, margins)
 
 
 def _stat(values: np.ndarray) -> dict:
@@ -93,7 +99,7 @@ def summarize(res: MCResult, scenario: Scenario) -> dict:
     thrust = np.abs(act[..., 0:3]).sum((1, 2)) * res.dt
     torque = np.abs(act[..., 3:6]).sum((1, 2)) * res.dt
     att = angle_deg(attitude_error(xf[:, 6:10], scenario.q_des))
-    return {
+    out = {
         "runs": int(n),
         "docked": int(res.docked.sum()),
         "success_rate": float(res.docked.mean()),
@@ -107,13 +113,18 @@ def summarize(res: MCResult, scenario: Scenario) -> dict:
         "final_att_err_deg": _stat(att),
         "final_rate_err_deg_s": _stat(np.rad2deg(np.abs(xf[:, 10:13]))),
     }
+    if res.margins:
+        out["constraints"] = summarize_margins(res.margins, res.dt)
+        out["constraint_violations"] = int(sum(c["runs_violated"] for c in out["constraints"].values()))
+    return out
 
 
 def save_npz(path: str | Path, res: MCResult, **extra: np.ndarray) -> None:
     """Write the runs atomically (temp file in the same folder, then rename)."""
     with atomic_output(path, suffix=".npz") as tmp:
+        margins = {f"margin_{k}": v for k, v in res.margins.items()}  # per step, units: rpod.constraints.UNITS
         np.savez_compressed(tmp, states=res.states, actions=res.actions, lengths=res.lengths,
-                            docked=res.docked, collided=res.collided, dt=np.float64(res.dt), **extra)
+                            docked=res.docked, collided=res.collided, dt=np.float64(res.dt), **margins, **extra)
 
 
 def _fmt(v: object, digits: int = 4) -> str:
@@ -151,4 +162,12 @@ def format_table(summary: dict, paper: dict | None = None, title: str = "") -> s
             p = paper.get(key, {})
             row += f" {_fmt(p.get('mean', '-'))} | {_fmt(p.get('max', '-'))} |"
         lines.append(row + f" {unit} |")
+    if "constraints" in summary:
+        lines += ["", "| path constraint | runs violated | violation time (all runs) | worst margin | units |",
+                  "|---|---|---|---|---|"]
+        for name in CONSTRAINTS:
+            c = summary["constraints"][name]
+            worst = "not active" if c["worst_margin"] is None else _fmt(c["worst_margin"])
+            lines.append(f"| {name} | {c['runs_violated']}/{summary['runs']} | {c['violation_time_s']:g} s | "
+                         f"{worst} | {c['units']} |")
     return "\n".join(lines)
