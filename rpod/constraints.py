@@ -125,8 +125,7 @@ def margins(x: Any, u: Any, sc: Scenario) -> dict[str, Any]:
 
 def penalty(h: Any, weight: float, band: float) -> Any:
     """Smooth reward penalty (>= 0): weight * max(0, (band - h) / band)^2; 0 for h >= band or inactive (inf)."""
-    s = (band - h) * (1.0 / band)
-    s = B.where(s > 0, s, s * 0.0)
+    s = B.clip((band - h) * (1.0 / band), 0.0, np.inf)  # clip, not where: s * 0 would be NaN for h = inf
     return weight * s * s
 
 

@@ -4,6 +4,8 @@ r1 (shaping, discounted by gamma1) = - (a - a_ref)^T M (a - a_ref)      LQR refe
                                      - alpha^T Q alpha                   alpha = [2 q_err_v, omega - omega_des]
                                      - u^T P u                           control cost on the saturated command
                                      - c sin(pi/2 |r_p| / r_col)         only while the port is inside the box
+                                     - sum_k w_k max(0, (b_k - h_k)/b_k)^2  path constraints (ours, issue 12;
+                                       rpod.constraints, [constraints] weights; 0 without the table)
 r2 (bonus, discounted by gamma2)   =   d  when the docking gates hold.
 
 Timing (ours; the paper writes r(x_t, u_t)): the terms that u_t drives directly (acceleration error,
@@ -19,11 +21,12 @@ import numpy as np
 
 from rpod import backend as B
 from rpod.config import Scenario
+from rpod.constraints import reward_penalty
 from rpod.lqr import lqr_reference
 from rpod.plant import docked, in_collision_box, port_position_inertial
 from rpod.rotations import attitude_error
 
-TERMS = ("lqr", "attitude", "control", "collision", "dock")
+TERMS = ("lqr", "attitude", "control", "collision", "constraint", "dock")
 
 
 def reward_terms(x: Any, u_sat: Any, x_next: Any, scenario: Scenario, is_docked: Any = None) -> dict[str, Any]:
@@ -50,10 +53,12 @@ def reward_terms(x: Any, u_sat: Any, x_next: Any, scenario: Scenario, is_docked:
     if is_docked is None:
         is_docked = docked(x_next, scenario)
     dock = B.where(is_docked, B.const(dist, scenario.d) + dist * 0.0, dist * 0.0)
-    return {"lqr": lqr, "attitude": attitude, "control": control, "collision": collision, "dock": dock}
+    constraint = -reward_penalty(x, u_sat, x_next, scenario)
+    return {"lqr": lqr, "attitude": attitude, "control": control, "collision": collision,
+            "constraint": constraint, "dock": dock}
 
 
 def split_rewards(terms: dict[str, Any]) -> tuple[Any, Any]:
     """(r1, r2): the shaping stream and the docking-bonus stream."""
-    r1 = terms["lqr"] + terms["attitude"] + terms["control"] + terms["collision"]
+    r1 = terms["lqr"] + terms["attitude"] + terms["control"] + terms["collision"] + terms["constraint"]
     return r1, terms["dock"]

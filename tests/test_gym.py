@@ -25,7 +25,7 @@ def test_episode_terminates_on_docking_with_bonus(sc):
             break
     assert terminated and not truncated
     assert terms["dock"] == 1000.0
-    assert set(terms) == {"lqr", "attitude", "control", "collision", "dock"}
+    assert set(terms) == {"lqr", "attitude", "control", "collision", "constraint", "dock"}
 
 
 def test_truncation_at_training_time_limit():
