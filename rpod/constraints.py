@@ -27,8 +27,8 @@ import numpy as np
 
 from rpod import backend as B
 from rpod.config import Constraints, Scenario
-from rpod.plant import port_position_inertial, port_state
-from rpod.rotations import cross, quat_rotate
+from rpod.plant import port_position_inertial
+from rpod.rotations import cross
 
 NAMES = ("collision", "speed", "corridor", "fov", "plume")
 UNITS = {"collision": "m", "speed": "m/s", "corridor": "m", "fov": "deg", "plume": "N"}
@@ -53,10 +53,21 @@ def _inactive(h: Any, active: Any) -> Any:
     return B.where(active, h, B.const(h, np.inf))
 
 
-def collision_margin(x: Any, sc: Scenario) -> Any:
-    """Signed distance (m) of the chaser port to the keep-out box: > 0 outside, < 0 strictly inside."""
-    p = port_position_inertial(x, sc)
-    lo, hi = B.const(p, sc.box_lo), B.const(p, sc.box_hi)
+class _Geometry:
+    """What the margins share, computed once per state: the chaser port relative to the target port r_p
+    (m, I), its distance d and the chaser docking axis in I (unit; R r_c / |r_c|, from the same rotation)."""
+
+    def __init__(self, x: Any, sc: Scenario) -> None:
+        port = port_position_inertial(x, sc)
+        self.r_p = port - B.const(port, sc.port_target)
+        self.d = _norm(self.r_p)
+        self.axis = (port - x[..., 0:3]) * (1.0 / float(np.linalg.norm(sc.port_body)))
+        self.x, self.sc = x, sc
+
+
+def _collision(g: _Geometry) -> Any:
+    p = g.r_p + B.const(g.r_p, g.sc.port_target)
+    lo, hi = B.const(p, g.sc.box_lo), B.const(p, g.sc.box_hi)
     a, b = lo - p, p - hi                       # > 0 on the outer side of each face
     e = B.where(a > b, a, b)                    # per axis: distance outside the slab (< 0 inside it)
     outside = _norm(B.where(e > 0, e, e * 0.0))
@@ -64,39 +75,59 @@ def collision_margin(x: Any, sc: Scenario) -> Any:
     return outside + B.where(deepest < 0, deepest, deepest * 0.0)
 
 
+def _speed(g: _Geometry) -> Any:
+    cs = _cs(g.sc)
+    return cs.speed_v0 + cs.speed_k * g.d - _norm(g.x[..., 3:6])
+
+
+def _corridor(g: _Geometry) -> Any:
+    cs = _cs(g.sc)
+    n = B.const(g.r_p, g.sc.target_axis)
+    axial = (g.r_p * n).sum(-1)
+    lateral = _norm(g.r_p - axial[..., None] * n)
+    h = cs.corridor_radius_at_port + math.tan(math.radians(cs.corridor_half_angle_deg)) * axial - lateral
+    return _inactive(h, g.d <= cs.corridor_range)
+
+
+def _fov_angle(g: _Geometry) -> Any:
+    los = -g.r_p
+    return B.atan2(_norm(cross(g.axis, los)), (g.axis * los).sum(-1)) * (180.0 / math.pi)
+
+
+def _fov(g: _Geometry) -> Any:
+    cs = _cs(g.sc)
+    h = cs.fov_half_angle_deg - _fov_angle(g)
+    return _inactive(h, (g.d >= cs.fov_min_range) & (g.d <= cs.fov_range))
+
+
+def _plume(g: _Geometry, u: Any) -> Any:
+    cs = _cs(g.sc)
+    return _inactive(cs.plume_max_force - braking_force(u, g.sc), g.d <= cs.plume_range)
+
+
+def collision_margin(x: Any, sc: Scenario) -> Any:
+    """Signed distance (m) of the chaser port to the keep-out box: > 0 outside, < 0 strictly inside."""
+    return _collision(_Geometry(x, sc))
+
+
 def speed_margin(x: Any, sc: Scenario) -> Any:
     """v0 + k d - |v_CoM| (m/s), d the port distance."""
-    cs = _cs(sc)
-    r_p, _ = port_state(x, sc)
-    return cs.speed_v0 + cs.speed_k * _norm(r_p) - _norm(x[..., 3:6])
+    return _speed(_Geometry(x, sc))
 
 
 def corridor_margin(x: Any, sc: Scenario) -> Any:
     """Cone radius at the port's axial distance minus its lateral offset (m), while d <= corridor range."""
-    cs = _cs(sc)
-    r_p, _ = port_state(x, sc)
-    n = B.const(r_p, sc.target_axis)
-    axial = (r_p * n).sum(-1)
-    lateral = _norm(r_p - axial[..., None] * n)
-    h = cs.corridor_radius_at_port + math.tan(math.radians(cs.corridor_half_angle_deg)) * axial - lateral
-    return _inactive(h, _norm(r_p) <= cs.corridor_range)
+    return _corridor(_Geometry(x, sc))
 
 
 def fov_angle_deg(x: Any, sc: Scenario) -> Any:
     """Angle (deg) between the chaser docking axis and the line of sight chaser port -> target port."""
-    r_p, _ = port_state(x, sc)
-    axis = quat_rotate(x[..., 6:10], B.const(r_p, np.broadcast_to(sc.chaser_axis_body, r_p.shape)))
-    los = -r_p
-    return B.atan2(_norm(cross(axis, los)), (axis * los).sum(-1)) * (180.0 / math.pi)
+    return _fov_angle(_Geometry(x, sc))
 
 
 def fov_margin(x: Any, sc: Scenario) -> Any:
     """Half angle minus the line-of-sight angle (deg), while min_range <= d <= range."""
-    cs = _cs(sc)
-    r_p, _ = port_state(x, sc)
-    d = _norm(r_p)
-    h = cs.fov_half_angle_deg - fov_angle_deg(x, sc)
-    return _inactive(h, (d >= cs.fov_min_range) & (d <= cs.fov_range))
+    return _fov(_Geometry(x, sc))
 
 
 def braking_force(u: Any, sc: Scenario) -> Any:
@@ -106,16 +137,13 @@ def braking_force(u: Any, sc: Scenario) -> Any:
 
 def plume_margin(x: Any, u: Any, sc: Scenario) -> Any:
     """max_force minus the braking force of the command u (N), while d <= plume range."""
-    cs = _cs(sc)
-    r_p, _ = port_state(x, sc)
-    h = cs.plume_max_force - braking_force(u, sc)
-    return _inactive(h, _norm(r_p) <= cs.plume_range)
+    return _plume(_Geometry(x, sc), u)
 
 
 def state_margins(x: Any, sc: Scenario) -> dict[str, Any]:
     """The constraints of the state alone: {name: h (...,)}."""
-    return {"collision": collision_margin(x, sc), "speed": speed_margin(x, sc),
-            "corridor": corridor_margin(x, sc), "fov": fov_margin(x, sc)}
+    g = _Geometry(x, sc)
+    return {"collision": _collision(g), "speed": _speed(g), "corridor": _corridor(g), "fov": _fov(g)}
 
 
 def margins(x: Any, u: Any, sc: Scenario) -> dict[str, Any]:
@@ -134,15 +162,18 @@ def reward_penalty(x: Any, u_sat: Any, x_next: Any, sc: Scenario) -> Any:
 
     Collision keeps the paper's own reward term. Constraints of weight 0 are not evaluated."""
     cs = sc.constraints
-    total = x[..., 0] * 0.0
     if cs is None or not cs.any_penalty:
-        return total
-    funcs = {"speed": lambda: speed_margin(x_next, sc), "corridor": lambda: corridor_margin(x_next, sc),
-             "fov": lambda: fov_margin(x_next, sc), "plume": lambda: plume_margin(x, u_sat, sc)}
+        return x[..., 0] * 0.0
+    pen = cs.penalty
+    g_next = _Geometry(x_next, sc) if any(pen[k].weight > 0 for k in ("speed", "corridor", "fov")) else None
+    funcs = {"speed": lambda: _speed(g_next), "corridor": lambda: _corridor(g_next), "fov": lambda: _fov(g_next),
+             "plume": lambda: _plume(_Geometry(x, sc), u_sat)}
+    total = None
     for name, h in funcs.items():
-        p = cs.penalty[name]
+        p = pen[name]
         if p.weight > 0:
-            total = total + penalty(h(), p.weight, p.band)
+            term = penalty(h(), p.weight, p.band)
+            total = term if total is None else total + term
     return total
 
 

@@ -264,3 +264,27 @@ def test_mc_json_has_the_constraint_fields_for_every_controller(tmp_path, small_
         for name in NAMES:
             assert runs[kind][0]["constraints"][name]["runs_violated"] == \
                 runs["torch"][0]["constraints"][name]["runs_violated"], (kind, name)
+
+
+def test_reward_penalty_is_the_sum_of_the_margin_penalties(sc, rng):
+    """The trainer's shared-geometry path equals the public margin functions, numpy and torch."""
+    from rpod.constraints import reward_penalty
+
+    n = 2000
+    x = np.zeros((n, 13))
+    x[:, 0] = rng.uniform(-11, -6, n)
+    x[:, 1:3] = rng.uniform(-0.8, 0.8, (n, 2))
+    x[:, 3:6] = rng.uniform(-0.3, 0.3, (n, 3))
+    q = np.tile(sc.q_des, (n, 1)) + rng.normal(scale=0.1, size=(n, 4))
+    x[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    u = rng.uniform(-200, 200, (n, 6))
+    xn = step(x, u, 1.0, sc)
+    p = sc.constraints.penalty
+    want = (penalty(speed_margin(xn, sc), p["speed"].weight, p["speed"].band)
+            + penalty(corridor_margin(xn, sc), p["corridor"].weight, p["corridor"].band)
+            + penalty(fov_margin(xn, sc), p["fov"].weight, p["fov"].band)
+            + penalty(plume_margin(x, u, sc), p["plume"].weight, p["plume"].band))
+    assert (want > 0).mean() > 0.3
+    np.testing.assert_allclose(reward_penalty(x, u, xn, sc), want, rtol=1e-12)
+    got = reward_penalty(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(xn), sc).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-12)
