@@ -152,9 +152,12 @@ def margins(x: Any, u: Any, sc: Scenario) -> dict[str, Any]:
 
 
 def penalty(h: Any, weight: float, band: float) -> Any:
-    """Smooth reward penalty (>= 0): weight * max(0, (band - h) / band)^2; 0 for h >= band or inactive (inf)."""
+    """Smooth reward penalty (>= 0) of a margin h, with s = max(0, (band - h) / band):
+    weight * s^2 inside the band (0 for h >= band or inactive, weight on the boundary h = 0), continued
+    linearly, weight * (2 s - 1), outside (C1; a far violation keeps a gradient without dwarfing the other
+    terms, as a square would: an untrained policy at 2 m/s would cost 2900 weights per step)."""
     s = B.clip((band - h) * (1.0 / band), 0.0, np.inf)  # clip, not where: s * 0 would be NaN for h = inf
-    return weight * s * s
+    return weight * B.where(s <= 1.0, s * s, 2.0 * s - 1.0)
 
 
 def reward_penalty(x: Any, u_sat: Any, x_next: Any, sc: Scenario) -> Any:

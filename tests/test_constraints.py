@@ -39,6 +39,8 @@ def test_config_values_and_derived_axes(sc):
     assert (c.corridor_range, c.corridor_half_angle_deg, c.corridor_radius_at_port) == (3.0, 15.0, 0.15)
     assert (c.fov_range, c.fov_min_range, c.fov_half_angle_deg) == (3.0, 1.0, 15.0)
     assert (c.plume_range, c.plume_max_force) == (5.0, 80.0)
+    assert {k: (p.weight, p.band) for k, p in c.penalty.items()} == {
+        "speed": (2.0, 0.03), "corridor": (2.0, 0.1), "fov": (2.0, 3.0), "plume": (2.0, 20.0)}
     # docked, the chaser port faces -x of the LM: the target axis points out of the port along -x
     np.testing.assert_allclose(sc.target_axis, [-1.0, 0.0, 0.0], atol=1e-15)
     np.testing.assert_allclose(sc.chaser_axis_body, [1.0, 0.0, 0.0])
@@ -137,9 +139,14 @@ def test_torch_matches_numpy(sc, rng):
 
 def test_penalty_shape():
     h = np.array([np.inf, 1.0, 0.1, 0.05, 0.0, -0.1])
-    np.testing.assert_allclose(penalty(h, 10.0, 0.1), [0.0, 0.0, 0.0, 2.5, 10.0, 40.0])
+    # s = (0.1 - h) / 0.1 = [-inf, -9, 0, 0.5, 1, 2] -> 0 outside the band, s^2 inside, 2 s - 1 beyond
+    np.testing.assert_allclose(penalty(h, 10.0, 0.1), [0.0, 0.0, 0.0, 2.5, 10.0, 30.0])
     t = penalty(torch.tensor(h), 10.0, 0.1)
-    np.testing.assert_allclose(t.numpy(), [0.0, 0.0, 0.0, 2.5, 10.0, 40.0])
+    np.testing.assert_allclose(t.numpy(), [0.0, 0.0, 0.0, 2.5, 10.0, 30.0])
+    # C1 at the boundary: slopes of s^2 and 2 s - 1 agree at s = 1
+    eps = 1e-6
+    left, right = penalty(np.array([eps * 0.1]), 1.0, 0.1)[0], penalty(np.array([-eps * 0.1]), 1.0, 0.1)[0]
+    assert (right - left) / (2 * eps) == pytest.approx(2.0, rel=1e-5)
 
 
 def test_reward_penalty_and_zero_weights_leave_the_paper_reward(sc):
@@ -152,8 +159,13 @@ def test_reward_penalty_and_zero_weights_leave_the_paper_reward(sc):
     hc = corridor_margin(xn, sc)
     hf = fov_margin(xn, sc)
     assert hc < 0.1 and hf < 3.0 and speed_margin(xn, sc) > 0.03
-    want = (10 * max(0.0, (0.1 - hc) / 0.1) ** 2 + 10 * max(0.0, (3.0 - hf) / 3.0) ** 2
-            + 10 * ((20.0 - (80.0 - 90.0)) / 20.0) ** 2)
+    def pen(h, band, w=2.0):
+        s = max(0.0, (band - h) / band)
+        return w * (s * s if s <= 1 else 2 * s - 1)
+
+    # plume: braking 90 N > 80 N: h = -10 N, s = 1.5 -> 2 * (2 * 1.5 - 1)
+    want = pen(hc, 0.1) + pen(hf, 3.0) + 2.0 * (2 * 1.5 - 1)
+    assert pen(-10.0, 20.0) == 2.0 * (2 * 1.5 - 1)
     assert t["constraint"] == pytest.approx(-want)
 
     tbl = table()
