@@ -6,7 +6,8 @@ classical comparison for the learned policy.
 * Translation: a_cmd = -K [e, v] per axis. Along x, the reward's LQR gains on the CoM position relative to
   the LQR origin (docked CoM + 3 m). Across track (y, z), a faster LQR of its own ([baseline]
   cross_track_q_pos / cross_track_q_vel; the reward's y, z design left the port 0.2-0.3 m off the axis at
-  1-3 m and broke the approach corridor and field of view, rpod.constraints) steers the *port*: the
+  1-3 m and broke the approach corridor and field of view, rpod.constraints; a config without these keys,
+  such as configs/apollo-v1.toml, flies the old baseline on the reward's gains) steers the *port*: the
   CoM target is shifted by the port offset (R - R_des) r_c that a residual attitude error causes (4.5 m
   lever arm), limited to +/- port_steer_limit_m so the large slew does not drag the CoM around.
 * Attitude: cascade in I. Rotation-vector error of q_err = q_des (x) q^-1 -> rate command
@@ -15,6 +16,8 @@ classical comparison for the learned policy.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -37,19 +40,24 @@ class BaselineController:
             zeta = float(cfg["att_damping"])
             self.max_rate = np.deg2rad(float(cfg["max_slew_rate_deg_s"]))
             self.steer_limit = float(cfg["port_steer_limit_m"])
-            xt_q_pos = float(cfg["cross_track_q_pos"])
-            xt_q_vel = float(cfg["cross_track_q_vel"])
         except KeyError as exc:
             raise ConfigError(f"missing key 'baseline.{exc.args[0]}'") from None
-        if not (wn > 0 and zeta > 0 and self.max_rate > 0 and self.steer_limit >= 0 and xt_q_pos > 0
-                and xt_q_vel >= 0):
+        if not (wn > 0 and zeta > 0 and self.max_rate > 0 and self.steer_limit >= 0):
             raise ConfigError("[baseline] gains must be positive")
         self.k_angle = wn / (2.0 * zeta)
         self.k_rate = 2.0 * zeta * wn
         reward_ref = lqr_reference(scenario)
         gains = reward_ref.gains.copy()
-        for axis in (1, 2):
-            gains[axis] = dlqr_gain(scenario.dt, xt_q_pos, xt_q_vel, float(scenario.lqr_r_acc[axis]))[0]
+        if ("cross_track_q_pos" in cfg) != ("cross_track_q_vel" in cfg):
+            raise ConfigError("[baseline] needs both cross_track_q_pos and cross_track_q_vel, or neither")
+        if "cross_track_q_pos" in cfg:
+            q_pos, q_vel = cfg["cross_track_q_pos"], cfg["cross_track_q_vel"]
+            ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (q_pos, q_vel))
+            if not (ok and q_pos > 0 and q_vel >= 0):
+                raise ConfigError(f"'baseline.cross_track_q_pos' must be > 0 and 'baseline.cross_track_q_vel' >= 0, "
+                                  f"got {q_pos!r}, {q_vel!r}")
+            for axis in (1, 2):
+                gains[axis] = dlqr_gain(scenario.dt, float(q_pos), float(q_vel), float(scenario.lqr_r_acc[axis]))[0]
         gains.setflags(write=False)
         self.ref = LQRReference(gains, reward_ref.origin)
         self.r_des_rc = quat_to_matrix(scenario.q_des) @ scenario.port_body

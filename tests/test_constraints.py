@@ -11,7 +11,7 @@ import torch
 
 from rpod.config import DEFAULT_CONFIG, REPO_ROOT, ConfigError, load_scenario, scenario_from_table
 from rpod.constraints import (NAMES, collision_margin, corridor_margin, fov_margin, margins, penalty,
-                              plume_margin, speed_margin, summarize_margins, trajectory_margins)
+                              plume_margin, speed_margin, summarize_margins)
 from rpod.plant import collided, step
 from rpod.reward import reward_terms, split_rewards
 from rpod.rotations import quat_to_matrix
@@ -300,3 +300,37 @@ def test_reward_penalty_is_the_sum_of_the_margin_penalties(sc, rng):
     np.testing.assert_allclose(reward_penalty(x, u, xn, sc), want, rtol=1e-12)
     got = reward_penalty(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(xn), sc).numpy()
     np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_baseline_keeps_every_constraint_on_the_testing_range_and_edge_cases(sc):
+    """The backup controller of run-time assurance: 1000/1000 + 128/128 docks, no violation of any kind."""
+    from rpod.baseline import BaselineController
+    from rpod.initial import initial_states
+    from rpod.montecarlo import simulate, summarize
+
+    ctrl = BaselineController(sc)
+    for rng_name, n in (("test", 1000), ("edge", 128)):
+        s = summarize(simulate(ctrl, initial_states(sc, rng_name, n, 2026), sc, 250.0), sc)
+        assert s["docked"] == n and s["collided"] == 0, rng_name
+        assert s["constraint_violations"] == 0, (rng_name, s["constraints"])
+        for name in NAMES:
+            assert s["constraints"][name]["worst_margin"] > 0 and s["constraints"][name]["runs_active"] == n
+
+
+def test_baseline_cross_track_gains(sc):
+    from rpod.baseline import BaselineController
+    from rpod.lqr import dlqr_gain, lqr_reference
+
+    g = BaselineController(sc).ref.gains
+    np.testing.assert_array_equal(g[0], lqr_reference(sc).gains[0])
+    np.testing.assert_allclose(g[1], dlqr_gain(1.0, 5e-5, 3e-3, 1.0)[0])
+    # the shipped policy's config has no such keys: the old baseline, on the reward's gains
+    v1 = load_scenario(REPO_ROOT / "configs" / "apollo-v1.toml")
+    np.testing.assert_array_equal(BaselineController(v1).ref.gains, lqr_reference(v1).gains)
+    t = table()
+    t["baseline"].pop("cross_track_q_vel")
+    with pytest.raises(ConfigError, match="cross_track_q_pos and cross_track_q_vel"):
+        BaselineController(scenario_from_table(t))
+    t["baseline"]["cross_track_q_vel"] = -1.0
+    with pytest.raises(ConfigError, match=r"baseline\.cross_track_q_pos"):
+        BaselineController(scenario_from_table(t))
