@@ -10,6 +10,7 @@ Right: the approach speed limit and the plume force limit against the port dista
 from __future__ import annotations
 
 import argparse
+import sys
 import math
 from pathlib import Path
 
@@ -33,9 +34,11 @@ def write_constraint_figure(sc: Scenario, out: str | Path) -> Path:
     from rpod.plant import port_state
     from rpod.rotations import quat_rotate
 
+    from rpod.constraints import NoConstraintsError
+
     cs = sc.constraints
     if cs is None:
-        raise ValueError(f"{sc.path}: no [constraints] table to draw")
+        raise NoConstraintsError(f"{sc.path}: no [constraints] table to draw")
     res = simulate(BaselineController(sc), nominal_state(sc)[None], sc, sc.test_episode_s)
     n = int(res.lengths[0])
     xs, us = res.states[0, : n + 1], res.actions[0, :n]
@@ -130,7 +133,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=str(DEFAULT_CONFIG))
     ap.add_argument("--out", default=str(REPO_ROOT / "docs" / "constraints.png"))
     args = ap.parse_args(argv)
-    print(f"wrote {write_constraint_figure(load_scenario(args.config), args.out)}")
+    from rpod.config import ConfigError
+    from rpod.errors import RpodError
+
+    try:
+        print(f"wrote {write_constraint_figure(load_scenario(args.config), args.out)}")
+    except (RpodError, ConfigError) as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from rpod import backend as B
 from rpod.config import Constraints, Scenario
+from rpod.errors import RpodError
 from rpod.plant import port_position_inertial
 from rpod.rotations import cross
 
@@ -35,8 +36,8 @@ UNITS = {"collision": "m", "speed": "m/s", "corridor": "m", "fov": "deg", "plume
 STATE_CONSTRAINTS = NAMES[:-1]  # h(x); plume is h(x, u)
 
 
-class NoConstraintsError(ValueError):
-    """The scenario file has no [constraints] table."""
+class NoConstraintsError(RpodError, ValueError):
+    """The scenario file has no [constraints] table (a user-fixable input error)."""
 
 
 def _cs(sc: Scenario) -> Constraints:

@@ -334,3 +334,14 @@ def test_baseline_cross_track_gains(sc):
     t["baseline"]["cross_track_q_vel"] = -1.0
     with pytest.raises(ConfigError, match=r"baseline\.cross_track_q_pos"):
         BaselineController(scenario_from_table(t))
+
+
+def test_constraint_figure(tmp_path, capsys):
+    from rpod.constraint_figure import main
+
+    out = tmp_path / "c.png"
+    assert main(["--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 50_000
+    bad = tmp_path / "none.png"
+    assert main(["--config", str(REPO_ROOT / "configs" / "apollo-v1.toml"), "--out", str(bad)]) == 1
+    assert "no [constraints] table" in capsys.readouterr().err and not bad.exists()
