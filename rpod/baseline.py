@@ -3,8 +3,11 @@
 It proves the scenario is dockable (if it cannot dock, the gates, frames or ports are wrong) and is the
 classical comparison for the learned policy.
 
-* Translation: a_cmd = -K [e, v] per axis with the reward's LQR gains. Along x the error is the CoM
-  position relative to the LQR origin (docked CoM + 3 m). Across track (y, z) it steers the *port*: the
+* Translation: a_cmd = -K [e, v] per axis. Along x, the reward's LQR gains on the CoM position relative to
+  the LQR origin (docked CoM + 3 m). Across track (y, z), a faster LQR of its own ([baseline]
+  cross_track_q_pos / cross_track_q_vel; the reward's y, z design left the port 0.2-0.3 m off the axis at
+  1-3 m and broke the approach corridor and field of view, rpod.constraints; a config without these keys,
+  such as configs/apollo-v1.toml, flies the old baseline on the reward's gains) steers the *port*: the
   CoM target is shifted by the port offset (R - R_des) r_c that a residual attitude error causes (4.5 m
   lever arm), limited to +/- port_steer_limit_m so the large slew does not drag the CoM around.
 * Attitude: cascade in I. Rotation-vector error of q_err = q_des (x) q^-1 -> rate command
@@ -14,10 +17,12 @@ classical comparison for the learned policy.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from rpod.config import ConfigError, Scenario
-from rpod.lqr import lqr_reference
+from rpod.lqr import LQRReference, dlqr_gain, lqr_reference
 from rpod.plant import saturate
 from rpod.rotations import attitude_error, cross, quat_rotate, quat_rotate_inv, quat_to_matrix
 
@@ -41,7 +46,20 @@ class BaselineController:
             raise ConfigError("[baseline] gains must be positive")
         self.k_angle = wn / (2.0 * zeta)
         self.k_rate = 2.0 * zeta * wn
-        self.ref = lqr_reference(scenario)
+        reward_ref = lqr_reference(scenario)
+        gains = reward_ref.gains.copy()
+        if ("cross_track_q_pos" in cfg) != ("cross_track_q_vel" in cfg):
+            raise ConfigError("[baseline] needs both cross_track_q_pos and cross_track_q_vel, or neither")
+        if "cross_track_q_pos" in cfg:
+            q_pos, q_vel = cfg["cross_track_q_pos"], cfg["cross_track_q_vel"]
+            ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (q_pos, q_vel))
+            if not (ok and q_pos > 0 and q_vel >= 0):
+                raise ConfigError(f"'baseline.cross_track_q_pos' must be > 0 and 'baseline.cross_track_q_vel' >= 0, "
+                                  f"got {q_pos!r}, {q_vel!r}")
+            for axis in (1, 2):
+                gains[axis] = dlqr_gain(scenario.dt, float(q_pos), float(q_vel), float(scenario.lqr_r_acc[axis]))[0]
+        gains.setflags(write=False)
+        self.ref = LQRReference(gains, reward_ref.origin)
         self.r_des_rc = quat_to_matrix(scenario.q_des) @ scenario.port_body
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
