@@ -34,6 +34,17 @@
 #include <stddef.h>
 #include <stdint.h>
 
+/* C99 `restrict` on the kernels' pointer arguments (they never alias).  C++ has no such keyword,
+ * so a C++ compiler (a translation unit that includes this header, or the generated .c compiled
+ * as C++) gets the __restrict extension of g++/clang++ instead, or nothing. */
+#ifndef __cplusplus
+#define RPOD_MLP_RESTRICT restrict
+#elif defined(__GNUC__) || defined(__clang__)
+#define RPOD_MLP_RESTRICT __restrict__
+#else
+#define RPOD_MLP_RESTRICT
+#endif
+
 /** Measured bound of |rpod_mlp_tanh_f(x) - tanh(x)| over every finite float x. */
 #define RPOD_MLP_TANH_F_MAX_ERR 1.0e-7
 /** Measured bound of |rpod_mlp_tanh_d(x) - tanh(x)| on a dense grid (double). */
@@ -104,8 +115,12 @@ static inline float rpod_mlp_sigmoid_f(float x)
  */
 
 /** acc[o] = b[o] + x * w[o] */
-static inline void rpod_mlp_bias_axpy_f(size_t n, float x, const float *restrict w, const float *restrict b,
-                                        float *restrict acc)
+static inline void rpod_mlp_bias_axpy_f(
+    size_t n,
+    float x,
+    const float *RPOD_MLP_RESTRICT w,
+    const float *RPOD_MLP_RESTRICT b,
+    float *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -114,9 +129,15 @@ static inline void rpod_mlp_bias_axpy_f(size_t n, float x, const float *restrict
 }
 
 /** acc[o] = (((b[o] + x[0] w0[o]) + x[1] w1[o]) + x[2] w2[o]) + x[3] w3[o] */
-static inline void rpod_mlp_bias_axpy4_f(size_t n, const float *restrict x, const float *restrict w0,
-                                         const float *restrict w1, const float *restrict w2,
-                                         const float *restrict w3, const float *restrict b, float *restrict acc)
+static inline void rpod_mlp_bias_axpy4_f(
+    size_t n,
+    const float *RPOD_MLP_RESTRICT x,
+    const float *RPOD_MLP_RESTRICT w0,
+    const float *RPOD_MLP_RESTRICT w1,
+    const float *RPOD_MLP_RESTRICT w2,
+    const float *RPOD_MLP_RESTRICT w3,
+    const float *RPOD_MLP_RESTRICT b,
+    float *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -125,7 +146,11 @@ static inline void rpod_mlp_bias_axpy4_f(size_t n, const float *restrict x, cons
 }
 
 /** acc[o] += x * w[o] */
-static inline void rpod_mlp_axpy_f(size_t n, float x, const float *restrict w, float *restrict acc)
+static inline void rpod_mlp_axpy_f(
+    size_t n,
+    float x,
+    const float *RPOD_MLP_RESTRICT w,
+    float *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -134,9 +159,14 @@ static inline void rpod_mlp_axpy_f(size_t n, float x, const float *restrict w, f
 }
 
 /** acc[o] = (((acc[o] + x[0] w0[o]) + x[1] w1[o]) + x[2] w2[o]) + x[3] w3[o] */
-static inline void rpod_mlp_axpy4_f(size_t n, const float *restrict x, const float *restrict w0,
-                                    const float *restrict w1, const float *restrict w2, const float *restrict w3,
-                                    float *restrict acc)
+static inline void rpod_mlp_axpy4_f(
+    size_t n,
+    const float *RPOD_MLP_RESTRICT x,
+    const float *RPOD_MLP_RESTRICT w0,
+    const float *RPOD_MLP_RESTRICT w1,
+    const float *RPOD_MLP_RESTRICT w2,
+    const float *RPOD_MLP_RESTRICT w3,
+    float *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -293,8 +323,12 @@ static inline double rpod_mlp_sigmoid_d(double x)
  */
 
 /** acc[o] = b[o] + x * w[o] */
-static inline void rpod_mlp_bias_axpy_d(size_t n, double x, const double *restrict w, const double *restrict b,
-                                        double *restrict acc)
+static inline void rpod_mlp_bias_axpy_d(
+    size_t n,
+    double x,
+    const double *RPOD_MLP_RESTRICT w,
+    const double *RPOD_MLP_RESTRICT b,
+    double *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -303,9 +337,15 @@ static inline void rpod_mlp_bias_axpy_d(size_t n, double x, const double *restri
 }
 
 /** acc[o] = (((b[o] + x[0] w0[o]) + x[1] w1[o]) + x[2] w2[o]) + x[3] w3[o] */
-static inline void rpod_mlp_bias_axpy4_d(size_t n, const double *restrict x, const double *restrict w0,
-                                         const double *restrict w1, const double *restrict w2,
-                                         const double *restrict w3, const double *restrict b, double *restrict acc)
+static inline void rpod_mlp_bias_axpy4_d(
+    size_t n,
+    const double *RPOD_MLP_RESTRICT x,
+    const double *RPOD_MLP_RESTRICT w0,
+    const double *RPOD_MLP_RESTRICT w1,
+    const double *RPOD_MLP_RESTRICT w2,
+    const double *RPOD_MLP_RESTRICT w3,
+    const double *RPOD_MLP_RESTRICT b,
+    double *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -314,7 +354,11 @@ static inline void rpod_mlp_bias_axpy4_d(size_t n, const double *restrict x, con
 }
 
 /** acc[o] += x * w[o] */
-static inline void rpod_mlp_axpy_d(size_t n, double x, const double *restrict w, double *restrict acc)
+static inline void rpod_mlp_axpy_d(
+    size_t n,
+    double x,
+    const double *RPOD_MLP_RESTRICT w,
+    double *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
@@ -323,9 +367,14 @@ static inline void rpod_mlp_axpy_d(size_t n, double x, const double *restrict w,
 }
 
 /** acc[o] = (((acc[o] + x[0] w0[o]) + x[1] w1[o]) + x[2] w2[o]) + x[3] w3[o] */
-static inline void rpod_mlp_axpy4_d(size_t n, const double *restrict x, const double *restrict w0,
-                                    const double *restrict w1, const double *restrict w2, const double *restrict w3,
-                                    double *restrict acc)
+static inline void rpod_mlp_axpy4_d(
+    size_t n,
+    const double *RPOD_MLP_RESTRICT x,
+    const double *RPOD_MLP_RESTRICT w0,
+    const double *RPOD_MLP_RESTRICT w1,
+    const double *RPOD_MLP_RESTRICT w2,
+    const double *RPOD_MLP_RESTRICT w3,
+    double *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {

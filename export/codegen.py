@@ -10,7 +10,9 @@ The stages, one module each:
 
 generate() runs them, renders the jinja2 templates and writes the output directory atomically:
 everything is produced in memory first, written into a temporary directory next to the
-target and renamed into place, so a failure never leaves a half-written directory.
+target and renamed into place, so a failure never leaves a half-written directory. An existing
+directory is replaced only when it holds nothing but an earlier output of ours, unchanged
+(check_output_dir); anything else there is refused, naming the files.
 
 Output: <prefix>.h, <prefix>.c, rpod_mlp.h (kernels), bench_main.c + bench_policy.h
 (native latency bench), Makefile, README.md (integrator notes), manifest.json.
@@ -38,10 +40,10 @@ from . import kernels, metadata, passes
 from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
 from .ir import CodegenError, Program, Ref
 from .metadata import IOInfo, MetadataError
-from .onnx_graph import build_program, load_model
+from .onnx_graph import build_program, double_tensors, load_model
 from .opkinds import KINDS
 
-__all__ = ["CodegenError", "generate", "GENERATOR_NAME"]
+__all__ = ["CodegenError", "GENERATOR_NAME", "check_output_dir", "generate"]
 
 GENERATOR_NAME = "rpod codegen"
 _TEMPLATES = Path(__file__).resolve().parent / "templates"
@@ -90,7 +92,8 @@ def _index_macros(items: list[dict[str, str]], stem: str) -> list[tuple[str, int
     return [(f"{stem}_{s}", i) for i, s in enumerate(idents)]
 
 
-def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -> tuple[dict[str, bytes], dict[str, Any]]:
+def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
+            narrowed: dict[str, Any] | None) -> tuple[dict[str, bytes], dict[str, Any]]:
     analysis = passes.analyse(prog, prec.pad)
     em = Emitter(prog, analysis, prec)
     em.emit()
@@ -131,6 +134,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
         "arrays": em.arrays, "decls": em.declarations(), "body": em.body,
         "out_buf": out_buf, "zero": prec.lit(0.0), "stack_bytes": em.stack_bytes(),
         "bench_lo": format_rows(bench_box["lo"], "    ", 4), "bench_hi": format_rows(bench_box["hi"], "    ", 4),
+        "narrowed": narrowed,
     }
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(_TEMPLATES)),
@@ -158,6 +162,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
         "onnx": {"sha256": onnx_sha, "opset": prog.opset, "producer": prog.producer,
                  "input": prog.input_name, "output": prog.output_name},
         "options": {"prefix": prefix, "precision": prec.name},
+        "narrowed": narrowed,
         "c_api": {
             "header": f"{prefix}.h", "step": f"int32_t {prefix}_step(const {prec.ctype} in[{P}_N_IN], {prec.ctype} out[{P}_N_OUT])",
             "n_in": prog.n_in, "n_out": prog.n_out,
@@ -182,22 +187,62 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
 # atomic write
 
 
-def _is_previous_output(d: Path) -> bool:
-    if not any(d.iterdir()):
-        return True
+def _listed_files(d: Path) -> dict[str, str] | None:
+    """The files (name -> sha256) the manifest.json in d lists, if d holds an earlier output of ours."""
     try:
         m = json.loads((d / "manifest.json").read_text())
-        return isinstance(m, dict) and m.get("generator", {}).get("name") == GENERATOR_NAME
-    except (OSError, ValueError, AttributeError):
-        return False
+    except (OSError, ValueError):
+        return None
+    if not isinstance(m, dict) or not isinstance(m.get("generator"), dict) or \
+            m["generator"].get("name") != GENERATOR_NAME or not isinstance(m.get("files"), dict):
+        return None
+    return {str(k): str(v) for k, v in m["files"].items()}
+
+
+def _sha256_of(p: Path) -> str | None:
+    try:
+        return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() and not p.is_symlink() else None
+    except OSError:
+        return None
+
+
+def _names(items: list[str], limit: int = 8) -> str:
+    shown = ", ".join(items[:limit])
+    return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
+
+
+def check_output_dir(out: Path) -> None:
+    """Refuse an output path that generate() would not replace safely.
+
+    A missing or empty directory is fine. An existing directory is replaced only when it is an earlier
+    output of this generator holding nothing but manifest.json and the files that manifest lists, each
+    unchanged (same sha256): anything a user added (a main.cpp, build products) or edited would be lost."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise CodegenError(f"output path {out} exists and is not a directory")
+    entries = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir())
+    if not entries:
+        return
+    listed = _listed_files(out)
+    if listed is None:
+        raise CodegenError(f"output directory {out} is not empty and holds no earlier {GENERATOR_NAME} output "
+                           "(no manifest.json of ours); refusing to replace it")
+    unlisted = [e for e in entries if e.rstrip("/") not in listed and e != "manifest.json"]
+    modified = [name for name, sha in sorted(listed.items()) if (out / name).exists() and _sha256_of(out / name) != sha]
+    if not unlisted and not modified:
+        return
+    what = []
+    if unlisted:
+        what.append(f"files {GENERATOR_NAME} did not write: {_names(unlisted)}")
+    if modified:
+        what.append(f"generated files changed since: {_names(modified)}")
+    raise CodegenError(f"output directory {out} holds {'; '.join(what)}; refusing to replace it "
+                       "(move them elsewhere, or choose another --out)")
 
 
 def _write_atomic(out: Path, files: dict[str, bytes]) -> None:
-    if out.exists() and not out.is_dir():
-        raise CodegenError(f"output path {out} exists and is not a directory")
-    if out.is_dir() and not _is_previous_output(out):
-        raise CodegenError(f"output directory {out} is not empty and holds no earlier {GENERATOR_NAME} output; "
-                           "refusing to replace it")
+    check_output_dir(out)  # again: the directory may have changed while we rendered
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     old: Path | None = None
@@ -232,9 +277,23 @@ def _check_prefix(prefix: str) -> None:
                            "are used by the runtime files")
 
 
+def _narrowing(model: Any, precision: str) -> dict[str, Any] | None:
+    """What float C narrows of a double-precision model (manifest "narrowed"), or None."""
+    if precision != "float":
+        return None
+    d = double_tensors(model)
+    if not d.names:
+        return None
+    return {"from": "double", "to": "float", "tensors": len(d.names), "names": list(d.names),
+            "constant_values": d.constant_values, "inexact_values": d.inexact_values}
+
+
 def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], prefix: str = "rpod_policy",
              precision: str = "float") -> dict[str, Any]:
     """Compile an ONNX MLP into a self-contained C99 directory; return the manifest.
+
+    A double-precision model generated as float is narrowed to binary32: the manifest's "narrowed"
+    entry (None otherwise) says which tensors and how many constants round, and the header says so.
 
     Raises CodegenError (with the op type and node for unsupported graphs, or
     "not an ONNX model: <path>: <reason>") and then leaves no output directory behind.
@@ -242,6 +301,7 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     _check_prefix(prefix)
     if precision not in PRECISIONS:
         raise CodegenError(f"invalid precision {precision!r}: use 'float' or 'double'")
+    check_output_dir(Path(out_dir))  # before any work
     path = Path(onnx_path)
     model = load_model(path)
     onnx_sha = hashlib.sha256(path.read_bytes()).hexdigest()
@@ -250,6 +310,6 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
         io = metadata.read_io_info(prog.metadata, prog.n_in, prog.n_out)
     except MetadataError as exc:
         raise CodegenError(str(exc)) from None
-    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, onnx_sha)
+    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, onnx_sha, _narrowing(model, precision))
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -16,6 +16,7 @@ The graph's metadata_props are carried over as they are; nothing here knows what
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,7 +27,8 @@ from onnx import helper, numpy_helper
 from .ir import BOOL, FLOAT, CodegenError, Const, Op, Operand, Program, Ref, Value
 from .opkinds import KINDS
 
-__all__ = ["CodegenError", "SUPPORTED_OPS", "build_program", "fold_constants", "load_model"]
+__all__ = ["CodegenError", "DoubleTensors", "SUPPORTED_OPS", "build_program", "double_tensors", "fold_constants",
+           "load_model"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -443,6 +445,42 @@ def fold_constants(model: onnx.ModelProto,
             if name:
                 consts[name] = Const(arr, f'node "{label}" ({node.op_type})')
     return consts, nodes
+
+
+@dataclass(frozen=True)
+class DoubleTensors:
+    """The tensors a model declares as double: what float C code narrows to binary32."""
+
+    names: tuple[str, ...]  # graph input/output, initializers, Constant-node values, Cast-to-double results
+    constant_values: int    # elements of the double initializers and Constant values
+    inexact_values: int     # ... of which binary32 cannot hold exactly (they round)
+
+
+def double_tensors(model: onnx.ModelProto) -> DoubleTensors:
+    """Every tensor of `model` typed double (tensor(double) or a Cast to DOUBLE), in graph order."""
+    g = model.graph
+    double = onnx.TensorProto.DOUBLE
+    names: list[str] = []
+    consts: list[np.ndarray] = []
+    for vi in (*g.input, *g.output):
+        if vi.type.tensor_type.elem_type == double and vi.name not in {t.name for t in g.initializer}:
+            names.append(vi.name)
+    for t in g.initializer:
+        if t.data_type == double:
+            names.append(t.name)
+            consts.append(numpy_helper.to_array(t))
+    for node in g.node:
+        if node.op_type == "Constant":
+            for a in node.attribute:
+                if a.type == onnx.AttributeProto.TENSOR and a.t.data_type == double:
+                    names.append(node.output[0])
+                    consts.append(numpy_helper.to_array(a.t))
+        elif node.op_type == "Cast" and any(a.name == "to" and a.i == double for a in node.attribute):
+            names.append(node.output[0])
+    values = np.concatenate([c.reshape(-1) for c in consts]) if consts else np.zeros(0)
+    with np.errstate(over="ignore"):
+        inexact = int(np.count_nonzero((values.astype(np.float32).astype(np.float64) != values) & ~np.isnan(values)))
+    return DoubleTensors(tuple(dict.fromkeys(names)), int(values.size), inexact)
 
 
 def build_program(model: onnx.ModelProto) -> Program:

@@ -113,6 +113,12 @@ def cmd_codegen(args: argparse.Namespace) -> dict:
 
     manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision)
     print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}), Makefile, manifest.json")
+    nar = manifest.get("narrowed")
+    if nar:
+        names = ", ".join(nar["names"][:4]) + (f" and {len(nar['names']) - 4} more" if len(nar["names"]) > 4 else "")
+        print(f"rpod codegen: warning: {args.onnx} is double precision; --precision float narrowed its "
+              f"{nar['tensors']} double tensors ({names}) to float, {nar['inexact_values']} of "
+              f"{nar['constant_values']} constant values rounded (--precision double keeps them)", file=sys.stderr)
     return manifest
 
 
@@ -214,7 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("codegen", help="ONNX MLP -> dependency-free C99 controller directory")
     p.add_argument("onnx", help="ONNX model (feed-forward MLP)")
-    p.add_argument("--out", required=True, help="directory to write (replaced atomically)")
+    p.add_argument("--out", required=True,
+                   help="directory to write; an earlier codegen output there is replaced (atomically) only if it "
+                        "holds nothing but the files its manifest.json lists, unchanged; otherwise refused")
     p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
     p.add_argument("--precision", choices=("float", "double"), default="float")
     _add_common(p)
