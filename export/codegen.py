@@ -15,7 +15,8 @@ directory is replaced only when it holds nothing but an earlier output of ours, 
 (check_output_dir); anything else there is refused, naming the files.
 
 Output: <prefix>.h, <prefix>.c, rpod_mlp.h (kernels), bench_main.c + bench_policy.h
-(native latency bench), Makefile, README.md (integrator notes), manifest.json.
+(native latency bench), Makefile, README.md (integrator notes for that directory: API, flags,
+CMake and Makefile recipes), manifest.json.
 Same ONNX bytes and options -> byte-identical files (no timestamps, no paths, sorted
 JSON, floats printed with exact round-trip precision).
 """
@@ -48,7 +49,7 @@ __all__ = ["CodegenError", "GENERATOR_NAME", "check_output_dir", "generate"]
 GENERATOR_NAME = "rpod codegen"
 _TEMPLATES = Path(__file__).resolve().parent / "templates"
 _C_RUNTIME = Path(__file__).resolve().parent.parent / "c_runtime"
-_RUNTIME_FILES = ("bench_main.c", "README.md")  # copied verbatim; rpod_mlp.h is rendered (kernels.py)
+_RUNTIME_FILES = ("bench_main.c",)  # copied verbatim; rpod_mlp.h (kernels.py) and README.md are rendered
 _RESERVED_PREFIXES = ("rpod_mlp", "bench_main", "bench_policy")
 _STATUS = (
     ("OK", 0, "Valid action, input inside the validated envelope (or no envelope known)."),
@@ -134,7 +135,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
         "arrays": em.arrays, "decls": em.declarations(), "body": em.body,
         "out_buf": out_buf, "zero": prec.lit(0.0), "stack_bytes": em.stack_bytes(),
         "bench_lo": format_rows(bench_box["lo"], "    ", 4), "bench_hi": format_rows(bench_box["hi"], "    ", 4),
-        "narrowed": narrowed,
+        "narrowed": narrowed, "tanh_max_err": f"{kernels.TANH[prec.name].max_err:.1e}",
     }
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(_TEMPLATES)),
@@ -149,6 +150,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
         f"{prefix}.c": env.get_template("policy.c.j2").render(ctx).encode(),
         "bench_policy.h": env.get_template("bench_policy.h.j2").render(ctx).encode(),
         "Makefile": env.get_template("Makefile.j2").render(ctx).encode(),
+        "README.md": env.get_template("README.md.j2").render(ctx).encode(),
     }
     files["rpod_mlp.h"] = kernels.render().encode()
     for name in _RUNTIME_FILES:

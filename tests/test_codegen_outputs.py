@@ -252,3 +252,107 @@ def test_header_and_kernels_compile_as_cpp(require_tool, onnx_file, tmp_path, pr
     pre = subprocess.run(["gcc", "-std=c99", "-E", "-P", str(c / "rpod_mlp.h")], capture_output=True, text=True,
                          check=True).stdout
     assert re.search(r"const \w+ \*restrict w0", pre) and "__restrict" not in pre
+
+
+# ---------------------------------------------------------------------------------------------
+# (d) the generated README: only local files, and recipes that build as written
+
+
+def readme_block(c_dir: Path, lang: str) -> str:
+    blocks = re.findall(rf"^```{lang}\n(.*?)^```$", (c_dir / "README.md").read_text(), re.S | re.M)
+    assert len(blocks) == 1, f"expected one ```{lang} block"
+    return blocks[0]
+
+
+MAIN_C = r"""#include <stdio.h>
+#include "rpod_policy.h"
+
+int main(void)
+{
+    const float x[RPOD_POLICY_N_IN] = {5.0f, -3.0f, 2.0f, 0.1f, 0.0f, -0.1f, 0.5f, 0.5f, 0.5f, 0.5f, 0.01f, 0.0f, -0.02f};
+    float y[RPOD_POLICY_N_OUT];
+    int i;
+    printf("%d", (int)rpod_policy_step(x, y));
+    for (i = 0; i < RPOD_POLICY_N_OUT; ++i) {
+        printf(" %.9e", (double)y[i]);
+    }
+    printf("\n");
+    return 0;
+}
+"""
+
+
+@pytest.fixture
+def project(onnx_file, tmp_path) -> Path:
+    """A firmware project tree with the generated directory in it, as the README assumes."""
+    proj = tmp_path / "fw"
+    proj.mkdir()
+    assert rpod("codegen", onnx_file, "--out", proj / "rpod_policy").returncode == 0
+    (proj / "main.c").write_text(MAIN_C)
+    return proj
+
+
+def test_readme_names_only_what_the_directory_holds(project):
+    c = project / "rpod_policy"
+    text = (c / "README.md").read_text()
+    for elsewhere in ("fuzz/", "targets/", "tools/", "tests/", "c_runtime"):
+        assert elsewhere not in text, elsewhere
+    local = set(re.findall(r"`([\w.-]+\.(?:c|h|json|md))`", text)) | set(re.findall(r"`(Makefile)`", text))
+    assert local and local <= {p.name for p in c.iterdir()}, local - {p.name for p in c.iterdir()}
+    # and c_runtime/README.md, the repository's notes, is no longer what the directory carries
+    assert text != (H.ROOT / "c_runtime" / "README.md").read_text()
+
+
+def test_readme_cmake_snippet_builds_and_runs(require_tool, project, onnx_file):
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake not installed")
+    require_tool("gcc")
+    (project / "CMakeLists.txt").write_text(
+        "cmake_minimum_required(VERSION 3.13)\nproject(fw C)\n" + readme_block(project / "rpod_policy", "cmake")
+        + "add_executable(firmware main.c)\ntarget_link_libraries(firmware PRIVATE rpod_policy)\n")
+    before = snapshot(project / "rpod_policy")
+    build = project / "build"
+    r = subprocess.run(["cmake", "-S", str(project), "-B", str(build), "-DCMAKE_C_COMPILER=gcc"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = subprocess.run(["cmake", "--build", str(build), "--verbose"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lib_cmd = next(line for line in r.stdout.splitlines() if "rpod_policy.c" in line and " -c " in line)
+    for flag in ("-std=c99", "-Werror", "-Wconversion", "-ffp-contract=off", "-pedantic"):
+        assert flag in lib_cmd.split(), (flag, lib_cmd)
+    main_cmd = next(line for line in r.stdout.splitlines() if "main.c" in line and " -c " in line)
+    assert "-ffp-contract=off" not in main_cmd  # PRIVATE to the library; the include dir is PUBLIC
+    out = subprocess.run([str(build / "firmware")], capture_output=True, text=True, check=True).stdout.split()
+    x = np.array([[5.0, -3.0, 2.0, 0.1, 0.0, -0.1, 0.5, 0.5, 0.5, 0.5, 0.01, 0.0, -0.02]])
+    assert out[0] == "0"
+    assert np.abs(np.array([float(v) for v in out[1:]]) - H.ort_run(onnx_file, x)[0]).max() / H.LIMITS.min() <= 1e-5
+    assert snapshot(project / "rpod_policy") == before  # nothing built into the generated folder
+
+
+def test_readme_makefile_recipe_cross_compiles_for_cortex_m4(require_tool, project, onnx_file):
+    require_tool("arm-none-eabi-gcc")
+    recipe = readme_block(project / "rpod_policy", "make")
+    (project / "Makefile").write_text(
+        "CC = arm-none-eabi-gcc\nCFLAGS = -mcpu=cortex-m4 -mfpu=fpv4-sp-d16 -mfloat-abi=hard -mthumb -O2\n\n"
+        + recipe + "\nOBJS += $(BUILD)/main.o\n\nall: $(OBJS)\n\n"
+        "$(BUILD)/main.o: main.c\n\t@mkdir -p $(@D)\n\t$(CC) $(CFLAGS) $(CPPFLAGS) -std=c99 -Wall -Werror -c $< -o $@\n"
+        ".PHONY: all\n")
+    before = snapshot(project / "rpod_policy")
+    r = subprocess.run(["make", "-C", str(project), "all"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    obj = project / "build" / "rpod_policy.o"
+    assert "-ffp-contract=off" in r.stdout and "-mfloat-abi=hard" in r.stdout
+    attrs = subprocess.run(["arm-none-eabi-readelf", "-A", str(obj)], capture_output=True, text=True,
+                           check=True).stdout
+    assert "Tag_CPU_arch: v7E-M" in attrs and "Tag_ABI_VFP_args: VFP registers" in attrs
+    assert "Tag_FP_arch: VFPv4-D16" in attrs and "Tag_ABI_HardFP_use: SP only" in attrs
+    dis = subprocess.run(["arm-none-eabi-objdump", "-d", str(obj)], capture_output=True, text=True, check=True).stdout
+    assert re.search(r"\svmul\.f32", dis) and not re.search(r"\svf(n?ma|n?ms)\.", dis), "fused multiply-adds"
+    assert subprocess.run(["arm-none-eabi-nm", "-u", str(obj)], capture_output=True, text=True).stdout == ""
+    syms = subprocess.run(["arm-none-eabi-nm", "-g", "--defined-only", str(obj)], capture_output=True,
+                          text=True).stdout.split()
+    assert syms[-2:] == ["T", "rpod_policy_step"]
+    assert (project / "build" / "main.o").is_file()
+    assert snapshot(project / "rpod_policy") == before  # objects went to build/, so regenerating works
+    r = rpod("codegen", onnx_file, "--out", project / "rpod_policy", "--prefix", "rpod_policy")
+    assert r.returncode == 0, r.stderr
