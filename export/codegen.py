@@ -189,8 +189,9 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
 # atomic write
 
 
-def _listed_files(d: Path) -> dict[str, str] | None:
-    """The files (name -> sha256) the manifest.json in d lists, if d holds an earlier output of ours."""
+def _listed_files(d: Path) -> tuple[dict[str, str], str] | None:
+    """The files (name -> sha256) the manifest.json in d lists and its prefix, if d holds an earlier output
+    of ours."""
     try:
         m = json.loads((d / "manifest.json").read_text())
     except (OSError, ValueError):
@@ -198,7 +199,8 @@ def _listed_files(d: Path) -> dict[str, str] | None:
     if not isinstance(m, dict) or not isinstance(m.get("generator"), dict) or \
             m["generator"].get("name") != GENERATOR_NAME or not isinstance(m.get("files"), dict):
         return None
-    return {str(k): str(v) for k, v in m["files"].items()}
+    prefix = m.get("options", {}).get("prefix") if isinstance(m.get("options"), dict) else None
+    return {str(k): str(v) for k, v in m["files"].items()}, str(prefix)
 
 
 def _sha256_of(p: Path) -> str | None:
@@ -226,10 +228,11 @@ def check_output_dir(out: Path) -> None:
     entries = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir())
     if not entries:
         return
-    listed = _listed_files(out)
-    if listed is None:
+    found = _listed_files(out)
+    if found is None:
         raise CodegenError(f"output directory {out} is not empty and holds no earlier {GENERATOR_NAME} output "
                            "(no manifest.json of ours); refusing to replace it")
+    listed, old_prefix = found
     unlisted = [e for e in entries if e.rstrip("/") not in listed and e != "manifest.json"]
     modified = [name for name, sha in sorted(listed.items()) if (out / name).exists() and _sha256_of(out / name) != sha]
     if not unlisted and not modified:
@@ -239,8 +242,10 @@ def check_output_dir(out: Path) -> None:
         what.append(f"files {GENERATOR_NAME} did not write: {_names(unlisted)}")
     if modified:
         what.append(f"generated files changed since: {_names(modified)}")
+    products = {f"{old_prefix}.o", f"lib{old_prefix}.a", "bench"}  # what its Makefile builds
+    hint = f"; `make -C {out} clean` removes the Makefile's build products" if set(unlisted) & products else ""
     raise CodegenError(f"output directory {out} holds {'; '.join(what)}; refusing to replace it "
-                       "(move them elsewhere, or choose another --out)")
+                       f"(move them elsewhere or choose another --out{hint})")
 
 
 def _write_atomic(out: Path, files: dict[str, bytes]) -> None:

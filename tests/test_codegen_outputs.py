@@ -70,9 +70,21 @@ def test_user_files_in_an_output_are_never_deleted(onnx_file, tmp_path, added):
     for name in shown:
         assert name in r.stderr, (name, r.stderr)
     for name in GENERATED:  # only the unlisted ones are named
-        assert f" {name}" not in r.stderr.split("did not write:")[1]
+        assert f" {name}" not in r.stderr.split("did not write:")[1].split(";")[0]
     assert snapshot(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c"]  # no temporary directory left
+    assert ("make -C" in r.stderr) == ("rpod_policy.o" in added)  # build products: say how to clean them
+
+
+def test_after_make_clean_the_output_can_be_regenerated(onnx_file, tmp_path):
+    out = tmp_path / "c"
+    assert rpod("codegen", onnx_file, "--out", out).returncode == 0
+    subprocess.run(["make", "-s", "-C", str(out), "CC=gcc", "all", "bench"], check=True, capture_output=True)
+    r = rpod("codegen", onnx_file, "--out", out)
+    assert r.returncode == 1 and "bench, librpod_policy.a, rpod_policy.o" in r.stderr and "clean" in r.stderr
+    subprocess.run(["make", "-s", "-C", str(out), "clean"], check=True, capture_output=True)
+    r = rpod("codegen", onnx_file, "--out", out)
+    assert r.returncode == 0, r.stderr
 
 
 def test_an_edited_generated_file_is_not_overwritten(onnx_file, tmp_path):
