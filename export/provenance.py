@@ -1,0 +1,132 @@
+"""Provenance of an ONNX model: the sha256 of the model file and of every external-data file it uses, and
+the double -> float narrowing a `--precision float` code generation applies to a double model.
+
+The torch dynamo exporter (and onnx.save_model(..., save_as_external_data=True)) keeps weights in files
+beside the `.onnx`; the generated C depends on them, so a record that hashes only the `.onnx` would not
+change when a weight does. Locations are relative to the model's folder (ONNX's rule); a location that is
+absolute, leaves that folder or names a missing file is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Iterator
+
+import onnx
+
+from rpod.errors import RpodError
+
+
+class ProvenanceError(RpodError):
+    """A model whose external data cannot be found or lies outside the model's folder."""
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _graph_tensors(graph: onnx.GraphProto) -> Iterator[onnx.TensorProto]:
+    yield from graph.initializer
+    for sp in graph.sparse_initializer:
+        yield sp.values
+        yield sp.indices
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.HasField("t"):
+                yield attr.t
+            yield from attr.tensors
+            if attr.HasField("sparse_tensor"):
+                yield attr.sparse_tensor.values
+                yield attr.sparse_tensor.indices
+            if attr.HasField("g"):
+                yield from _graph_tensors(attr.g)
+            for g in attr.graphs:
+                yield from _graph_tensors(g)
+
+
+def iter_tensors(model: onnx.ModelProto) -> Iterator[onnx.TensorProto]:
+    """Every tensor of the model: initializers, Constant values, tensors of subgraphs and functions."""
+    yield from _graph_tensors(model.graph)
+    for fn in model.functions:
+        for node in fn.node:
+            for attr in node.attribute:
+                if attr.HasField("t"):
+                    yield attr.t
+
+
+def external_locations(model: onnx.ModelProto) -> list[str]:
+    """The distinct external-data locations the model's tensors refer to, in first-use order."""
+    seen: dict[str, None] = {}
+    for t in iter_tensors(model):
+        if t.data_location == onnx.TensorProto.EXTERNAL:
+            loc = next((e.value for e in t.external_data if e.key == "location"), None)
+            if not loc:
+                raise ProvenanceError(f"tensor {t.name!r} is stored externally but names no location")
+            seen.setdefault(loc, None)
+    return list(seen)
+
+
+def model_provenance(onnx_path: str | os.PathLike) -> dict:
+    """{"model": {"file", "sha256", "bytes"}, "external_data": [{"location", "sha256", "bytes"}, ...]}."""
+    p = Path(onnx_path)
+    if not p.is_file():
+        raise FileNotFoundError(2, "no such file", str(p))
+    try:
+        model = onnx.load(str(p), load_external_data=False)
+    except Exception as exc:  # protobuf decode errors come in many types
+        raise ProvenanceError(f"{p}: not an ONNX model ({type(exc).__name__})") from None
+    base = p.resolve().parent
+    files = []
+    for loc in external_locations(model):
+        f = (base / loc).resolve()
+        if Path(loc).is_absolute() or base not in f.parents:
+            raise ProvenanceError(f"{p}: external data location {loc!r} lies outside the model's folder")
+        if not f.is_file():
+            raise ProvenanceError(f"{p}: external data file {loc!r} is missing (expected {f})")
+        files.append({"location": loc, "sha256": sha256_file(f), "bytes": f.stat().st_size})
+    return {"model": {"file": p.name, "sha256": sha256_file(p), "bytes": p.stat().st_size}, "external_data": files}
+
+
+# ------------------------------------------------------------------------------------------ narrowing
+_DOUBLE = onnx.TensorProto.DOUBLE
+
+
+def double_values(model: onnx.ModelProto) -> list[str]:
+    """Where the model computes in double precision: graph inputs, outputs and value_info, initializers and
+    Constant values of type double, and Casts to double (names, in graph order)."""
+    g = model.graph
+    found: list[str] = []
+    for kind, vis in (("input", g.input), ("output", g.output), ("value", g.value_info)):
+        for vi in vis:
+            if vi.type.HasField("tensor_type") and vi.type.tensor_type.elem_type == _DOUBLE:
+                found.append(f"{kind} {vi.name}")
+    for t in g.initializer:
+        if t.data_type == _DOUBLE:
+            found.append(f"initializer {t.name}")
+    for node in g.node:
+        for attr in node.attribute:
+            if attr.HasField("t") and attr.t.data_type == _DOUBLE:
+                found.append(f"{node.op_type} {node.name or node.output[0]}")
+            if node.op_type == "Cast" and attr.name == "to" and attr.i == _DOUBLE:
+                found.append(f"Cast {node.name or node.output[0]} (to double)")
+    return found
+
+
+def narrowing(model: onnx.ModelProto, precision: str) -> dict | None:
+    """None, or {"from": "double", "to": "float", "values": [...], "message"} when C in `precision` float
+    narrows a model that computes in double."""
+    if precision != "float":
+        return None
+    vals = double_values(model)
+    if not vals:
+        return None
+    shown = ", ".join(vals[:4]) + (f" and {len(vals) - 4} more" if len(vals) > 4 else "")
+    return {"from": "double", "to": "float", "values": vals,
+            "message": f"the model computes in double ({shown}); --precision float narrows it to float "
+                       "(use --precision double to keep it)"}
