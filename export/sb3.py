@@ -39,6 +39,7 @@ import torch
 from torch import nn
 
 from rpod.errors import RpodError
+from rpod.export.box_samples import box_samples
 from rpod.export.annotate import (
     AnnotateError, check_box, io_entries, io_metadata, output_limits_from_box, read_box_file, set_metadata,
 )
@@ -198,28 +199,6 @@ def to_onnx(actor: nn.Module, n_obs: int) -> onnx.ModelProto:
 
 
 # ------------------------------------------------------------------------------------------ verification
-def box_samples(lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> dict[str, np.ndarray]:
-    """Named groups: uniform inside the box, on its faces, at its corners, and outside it (up to 3x the span)."""
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    d = lo.size
-    span = hi - lo
-    n_in = n // 2
-    inside = lo + rng.random((n_in, d)) * span
-    faces = lo + rng.random((n // 4, d)) * span
-    k = rng.integers(0, d, len(faces))
-    faces[np.arange(len(faces)), k] = np.where(rng.random(len(faces)) < 0.5, lo[k], hi[k])
-    n_c = min(2 ** d, n // 8) if d < 30 else n // 8
-    if 2 ** d <= n_c:
-        bits = (np.arange(2 ** d)[:, None] >> np.arange(d)) & 1
-    else:
-        bits = rng.integers(0, 2, (n_c, d))
-    corners = np.where(bits == 1, hi, lo)
-    m = n - n_in - len(faces) - len(corners)
-    outside = lo + rng.uniform(-1.0, 2.0, (m, d)) * span
-    return {"inside": inside, "faces": faces, "corners": corners, "outside": outside}
-
-
 def reference_actions(model, vecnormalize, obs: np.ndarray) -> np.ndarray:
     """SB3's own answer: predict(normalize_obs(obs), deterministic=True)."""
     x = obs.astype(np.float32)

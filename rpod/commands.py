@@ -16,13 +16,33 @@ def cmd_export(args: argparse.Namespace) -> dict:
     from rpod.export.onnx_export import ExportError, export_policy
     from rpod.train.checkpoint import CheckpointError
 
+    if args.from_sb3:
+        return _export_sb3(args)
+    if args.vecnormalize or args.envelope:
+        raise CommandError("--vecnormalize and --envelope go with --from-sb3")
     try:
-        res = export_policy(args.policy, args.out)
+        res = export_policy(args.policy or DEFAULT_POLICY, args.out)
     except (ExportError, CheckpointError) as exc:
         raise CommandError(str(exc)) from None
     err = max(e / t for e, t in zip(res["max_abs_err"], res["tolerance"]))
     print(f"wrote {res['onnx']} (opset {res['opset']}, ops {', '.join(res['ops'])}); ONNX Runtime == Torch on "
           f"{res['verified_states']} states, worst error {err:.2g} of tolerance")
+    return res
+
+
+def _export_sb3(args: argparse.Namespace) -> dict:
+    from rpod.errors import RpodError
+    from rpod.export.sb3 import export_sb3
+
+    if args.policy:
+        raise CommandError("give either --policy or --from-sb3, not both")
+    try:
+        res = export_sb3(args.from_sb3, args.out, vecnormalize=args.vecnormalize, envelope=args.envelope)
+    except RpodError as exc:
+        raise CommandError(str(exc)) from None
+    err = max(e / t for e, t in zip(res["max_abs_err"], res["tolerance"]))
+    print(f"wrote {res['onnx']} ({res['algorithm']} deterministic actor, opset {res['opset']}, ops {', '.join(res['ops'])}); "
+          f"ONNX Runtime == SB3 predict on {res['verified_observations']} observations, worst error {err:.2g} of tolerance")
     return res
 
 
@@ -39,7 +59,10 @@ def cmd_codegen(args: argparse.Namespace) -> dict:
 
 def _reg_export(sub: argparse._SubParsersAction, common: Callable) -> None:
     p = sub.add_parser("export", help="policy file -> verified ONNX model (scaling inside the graph)")
-    p.add_argument("--policy", default=str(DEFAULT_POLICY))
+    p.add_argument("--policy", help=f"rpod policy file (default: {DEFAULT_POLICY})")
+    p.add_argument("--from-sb3", metavar="MODEL.zip", help="export a Stable-Baselines3 model's deterministic actor instead")
+    p.add_argument("--vecnormalize", metavar="STATS.pkl", help="VecNormalize statistics of the SB3 model (normalisation in the graph)")
+    p.add_argument("--envelope", metavar="FILE", help='validated input box (JSON {"lo": [...], "hi": [...]}), needed where the observation space is unbounded')
     p.add_argument("--out", required=True, help="ONNX file to write")
     common(p)
     p.set_defaults(func=cmd_export)
@@ -77,9 +100,33 @@ def _print_sil(result: dict, command: str) -> None:
         print(f"rpod {command}: failed checks: {'; '.join(result['failed'])}", file=sys.stderr)
 
 
+def cmd_sil_foreign(args: argparse.Namespace) -> dict:
+    """`rpod sil --onnx M --c-dir D [--env ID]` without --policy: C against ONNX Runtime (rpod.sil.foreign)."""
+    import sys
+
+    from rpod.errors import RpodError
+    from rpod.sil.foreign import run_foreign_sil, summary_lines
+
+    try:
+        res = run_foreign_sil(args.onnx, args.c_dir, env_id=args.env, episodes=args.episodes or 5,
+                              samples=args.samples, seed=args.seed, latency_calls=args.latency_calls,
+                              out_dir=args.out, log=None if args.quiet else (lambda s: print(s, flush=True)))
+    except (RpodError,) + _sil_errors() as exc:
+        raise CommandError(str(exc)) from None
+    print("\n".join(summary_lines(res)))
+    if not res["pass"]:
+        print(f"rpod sil: failed checks: {'; '.join(res['failed'])}", file=sys.stderr)
+    return res
+
+
 def cmd_sil(args: argparse.Namespace) -> dict:
     from rpod.sil.run import run_sil
 
+    if args.policy is None and args.onnx:
+        return cmd_sil_foreign(args)
+    if args.env or args.episodes:
+        raise CommandError("--env and --episodes compare C with ONNX Runtime: give --onnx MODEL without --policy")
+    args.policy = args.policy or str(DEFAULT_POLICY)
     try:
         res = run_sil(args.policy, args.c_dir, onnx=args.onnx, runs=args.runs, samples=args.samples, seed=args.seed,
                       out_dir=args.out, latency_calls=args.latency_calls,
@@ -94,9 +141,13 @@ def cmd_sil(args: argparse.Namespace) -> dict:
 
 def _reg_sil(sub: argparse._SubParsersAction, common: Callable) -> None:
     p = sub.add_parser("sil", help="software in the loop: generated C vs Torch vs ONNX Runtime, closed loop, latency")
-    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (the Torch reference)")
+    p.add_argument("--policy", help=f"policy file (the Torch reference; default: {DEFAULT_POLICY}, unless --onnx "
+                                    "is given alone: then C is compared with ONNX Runtime on that model)")
     p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output)")
     p.add_argument("--onnx", help="ONNX model to compare with (default: exported from --policy to a temp file)")
+    p.add_argument("--env", metavar="ENV_ID", help="with --onnx and no --policy: also fly closed-loop episodes of this "
+                                                   "Gymnasium environment with C and with ONNX Runtime")
+    p.add_argument("--episodes", type=int, help="closed-loop episodes with --env (default: 5)")
     p.add_argument("--runs", type=int, default=200, help="closed-loop runs from the testing range (default: %(default)s)")
     p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2026)
@@ -280,3 +331,33 @@ def _reg_optimal(sub: argparse._SubParsersAction, common: Callable) -> None:
 
 
 REGISTER.append(_reg_optimal)
+
+
+def cmd_envelope(args: argparse.Namespace) -> dict:
+    from rpod.errors import RpodError
+    from rpod.export.annotate import annotate_file
+
+    try:
+        res = annotate_file(args.onnx, box=args.box, env_id=args.from_env, out=args.out)
+    except RpodError as exc:
+        raise CommandError(str(exc)) from None
+    env = res["envelope"]
+    print(f"wrote {res['onnx']}: envelope of {len(env['lo'])} inputs from {res['from']}; inputs "
+          f"{', '.join(e['name'] for e in res['inputs'])}; outputs {', '.join(e['name'] for e in res['outputs'])}")
+    return res
+
+
+def _reg_envelope(sub: argparse._SubParsersAction, common: Callable) -> None:
+    p = sub.add_parser("envelope", help="add or replace the envelope, I/O names and units of any ONNX model")
+    p.add_argument("onnx", help="ONNX model (one input, one output)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--box", metavar="FILE", help='JSON {"lo": [...], "hi": [...]} (+ optional "inputs", "outputs", '
+                                                 '"output_limits")')
+    g.add_argument("--from-env", metavar="ENV_ID", help="a Gymnasium environment: its observation box, action limits "
+                                                        "and (where known) names and units")
+    p.add_argument("--out", help="ONNX file to write (default: the model, in place)")
+    common(p)
+    p.set_defaults(func=cmd_envelope)
+
+
+REGISTER.append(_reg_envelope)

@@ -1,0 +1,305 @@
+"""Software in the loop for any model: the generated C against ONNX Runtime, with no rpod policy file.
+
+`rpod sil --onnx MODEL.onnx --c-dir DIR [--env ENV_ID] [--episodes N]`:
+
+* open loop - inputs from the envelope box (the manifest's; else the environment's bounded observation box;
+  else [-1, 1] per input, noted): inside it, on its faces, at its corners and outside it
+  (rpod.export.box_samples). Per output, |C - ONNX Runtime| must stay within TOLERANCE_FRACTION of the
+  output limit (the manifest's; else of max(1, max |ONNX Runtime output|)); the C must report no error on
+  any finite input, and WARN_ENVELOPE exactly where an independent numpy test says the input is outside
+  the envelope (OK everywhere when there is none).
+* closed loop (with --env, any Gymnasium environment with a Box observation and action space) - the same
+  seeds are flown once with the C controller and once with ONNX Runtime in the loop; the episodes must
+  have the same length and termination and returns equal within RETURN_TOLERANCE (relative, at least
+  absolute 1e-9); the largest observation deviation along the trajectories is reported.
+* latency - C through cffi, C native (the c_runtime bench) and ONNX Runtime, as rpod.sil.latency; the
+  budget is checked on the p99 of the two C paths.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from rpod.errors import RpodError
+from rpod.export.box_samples import box_samples
+from rpod.sil.controllers import CController, OnnxController
+from rpod.sil.equivalence import in_envelope
+from rpod.sil.latency import BUDGET_NS, _timed_loop, machine_info, native_bench, stats, time_c_cffi
+
+TOLERANCE_FRACTION = 1e-5   # of each output limit, per output (as the Apollo SIL)
+RETURN_TOLERANCE = 1e-6     # |return_C - return_ORT| <= RETURN_TOLERANCE * max(1, |return_ORT|)
+MAX_STEPS = 1000            # per episode when the environment sets no time limit
+LATENCY_KEYS = ("median", "p99", "max")
+BUDGET_PATHS = ("c_cffi", "c_native")
+WARN_ENVELOPE = 1
+
+
+class ForeignSilError(RpodError):
+    """A model, C directory or environment that cannot be compared."""
+
+
+class OnnxRuntimeController(OnnxController):
+    """ONNX Runtime fed in the model's own input precision (float or double)."""
+
+    def __init__(self, onnx_path: str | os.PathLike, threads: int = 1) -> None:
+        try:
+            super().__init__(onnx_path, threads)
+        except ValueError as exc:
+            raise ForeignSilError(str(exc)) from None
+        t = self.session.get_inputs()[0].type
+        self.in_dtype = np.float64 if t == "tensor(double)" else np.float32
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        a = np.asarray(x, dtype=np.float64)
+        single = a.ndim == 1
+        a = a.reshape(-1, self.n_in)
+        out = self.session.run([self.output_name], {self.input_name: a.astype(self.in_dtype)})[0].astype(np.float64)
+        return out[0] if single else out
+
+
+# ------------------------------------------------------------------------------------------ open loop
+def _box(c_ctrl: CController, env_id: str | None, notes: list[str]) -> tuple[dict | None, np.ndarray, np.ndarray]:
+    """(the envelope the C checks, or None) and the box to draw inputs from."""
+    env = c_ctrl.info.envelope
+    if env is not None:
+        return env, np.asarray(env["lo"], float), np.asarray(env["hi"], float)
+    n = c_ctrl.n_in
+    if env_id is not None:
+        obs = _make_env(env_id).observation_space
+        if np.isfinite(obs.low).all() and np.isfinite(obs.high).all():
+            notes.append(f"the model carries no envelope: open-loop inputs drawn from {env_id}'s observation box")
+            return None, obs.low.astype(float), obs.high.astype(float)
+    notes.append("the model carries no envelope (add one with `rpod envelope`): open-loop inputs drawn from "
+                 "[-1, 1] per input")
+    return None, -np.ones(n), np.ones(n)
+
+
+def open_loop(c_ctrl: CController, ort_ctrl, groups: dict[str, np.ndarray], envelope: dict | None,
+              limits: list[float] | None) -> dict:
+    x = np.concatenate(list(groups.values()))
+    names = np.concatenate([[g] * len(v) for g, v in groups.items()])
+    a_c, status = c_ctrl.run(x)
+    a_c = a_c.astype(np.float64)
+    a_o = np.asarray(ort_ctrl(x), dtype=np.float64).reshape(len(x), -1)
+    if limits is not None:
+        scale, tol_basis = np.asarray(limits, float), "1e-5 x output limit"
+    else:
+        scale, tol_basis = np.maximum(1.0, np.abs(a_o[np.isfinite(a_o).all(1)]).max(0, initial=0.0)), \
+            "1e-5 x max(1, max |ONNX Runtime output|) (no output limits known)"
+    tol = TOLERANCE_FRACTION * scale
+    err = np.abs(a_c - a_o)
+    err[~np.isfinite(err)] = np.inf
+    over = (err > tol).any(1)
+    expect = np.zeros(len(x), np.int32) if envelope is None else \
+        np.where(in_envelope(x, envelope, c_ctrl.dtype), 0, WARN_ENVELOPE).astype(np.int32)
+    finite = np.isfinite(x).all(1)
+    checks = {"max_abs_err_c_vs_onnx": bool(not over.any()),
+              "no_error_status": bool(not np.any(status[finite] < 0)),
+              "envelope_status": bool(np.all(status == expect))}
+    worst = int(np.argmax((err / tol).max(1)))
+    return {
+        "samples": int(len(x)), "groups": {g: int(len(v)) for g, v in groups.items()},
+        "max_abs_err_c_vs_onnx": err.max(0).tolist(), "tolerance": tol.tolist(), "tolerance_basis": tol_basis,
+        "worst_fraction_of_tolerance": float((err / tol).max()), "worst_input": x[worst].tolist(),
+        "mismatches": int(over.sum()),
+        "mismatches_per_group": {g: int(over[names == g].sum()) for g in groups},
+        "status_counts": {str(int(k)): int(v) for k, v in zip(*np.unique(status, return_counts=True))},
+        "status_mismatches": int(np.sum(status != expect)),
+        "envelope": envelope is not None, "checks": checks, "pass": bool(all(checks.values())),
+    }
+
+
+# ------------------------------------------------------------------------------------------ closed loop
+def _make_env(env_id: str):
+    import gymnasium as gym
+    from gymnasium import spaces
+
+    try:
+        env = gym.make(env_id)
+    except Exception as exc:  # gymnasium raises several error types for unknown / unbuildable ids
+        raise ForeignSilError(f"cannot make Gymnasium environment {env_id!r} ({type(exc).__name__}: {exc})") from None
+    for what, sp in (("observation", env.observation_space), ("action", env.action_space)):
+        if not isinstance(sp, spaces.Box) or len(sp.shape) != 1:
+            env.close()
+            raise ForeignSilError(f"{env_id}: the {what} space is {sp}; `rpod sil --env` needs 1-D Box spaces")
+    return env
+
+
+def fly(env, controller: Callable[[np.ndarray], np.ndarray], seed: int, max_steps: int,
+        status_of: Callable[[], np.ndarray] | None = None) -> dict:
+    """One episode from env.reset(seed=seed): observations (T+1, n), actions (T, m), return, termination."""
+    obs, _ = env.reset(seed=int(seed))
+    observations, actions, rewards, errors = [np.asarray(obs, np.float64)], [], [], 0
+    terminated = truncated = False
+    for _ in range(max_steps):
+        a = np.asarray(controller(np.asarray(obs)), dtype=np.float64).reshape(env.action_space.shape)
+        if status_of is not None:
+            errors += int(np.sum(status_of() < 0))
+        obs, r, terminated, truncated, _ = env.step(a.astype(env.action_space.dtype))
+        observations.append(np.asarray(obs, np.float64))
+        actions.append(a)
+        rewards.append(float(r))
+        if terminated or truncated:
+            break
+    return {"observations": np.array(observations), "actions": np.array(actions), "return": float(np.sum(rewards)),
+            "steps": len(actions), "terminated": bool(terminated), "truncated": bool(truncated), "c_errors": errors}
+
+
+def closed_loop(c_ctrl: CController, ort_ctrl, env_id: str, episodes: int, seed: int) -> dict:
+    env_c, env_o = _make_env(env_id), _make_env(env_id)
+    try:
+        n_obs, n_act = env_c.observation_space.shape[0], env_c.action_space.shape[0]
+        if (n_obs, n_act) != (c_ctrl.n_in, c_ctrl.n_out):
+            raise ForeignSilError(f"{env_id} has {n_obs} observations and {n_act} actions, the C controller "
+                                  f"{c_ctrl.n_in} inputs and {c_ctrl.n_out} outputs")
+        limit = env_c.spec.max_episode_steps if env_c.spec is not None else None
+        max_steps = int(limit) if limit else MAX_STEPS
+        per = []
+        for k in range(episodes):
+            s = seed + k
+            rc = fly(env_c, c_ctrl, s, max_steps, status_of=lambda: c_ctrl.last_status)
+            ro = fly(env_o, ort_ctrl, s, max_steps)
+            same_len = rc["steps"] == ro["steps"] and rc["terminated"] == ro["terminated"]
+            n = min(len(rc["observations"]), len(ro["observations"]))
+            dev = float(np.abs(rc["observations"][:n] - ro["observations"][:n]).max())
+            m = min(len(rc["actions"]), len(ro["actions"]))
+            adev = float(np.abs(rc["actions"][:m] - ro["actions"][:m]).max()) if m else 0.0
+            rtol = RETURN_TOLERANCE * max(1.0, abs(ro["return"]))
+            per.append({"seed": s, "steps_c": rc["steps"], "steps_onnx": ro["steps"],
+                        "terminated_c": rc["terminated"], "terminated_onnx": ro["terminated"],
+                        "return_c": rc["return"], "return_onnx": ro["return"],
+                        "return_diff": abs(rc["return"] - ro["return"]), "return_tolerance": rtol,
+                        "max_obs_dev": dev, "max_action_dev": adev, "c_error_calls": rc["c_errors"],
+                        "match": bool(same_len and abs(rc["return"] - ro["return"]) <= rtol and rc["c_errors"] == 0)})
+    finally:
+        env_c.close()
+        env_o.close()
+    mism = [e["seed"] for e in per if not e["match"]]
+    return {"env": env_id, "episodes": episodes, "max_steps": max_steps,
+            "returns_c": [e["return_c"] for e in per], "returns_onnx": [e["return_onnx"] for e in per],
+            "max_return_diff": max(e["return_diff"] for e in per), "max_obs_dev": max(e["max_obs_dev"] for e in per),
+            "max_action_dev": max(e["max_action_dev"] for e in per),
+            "episode_mismatches": len(mism), "mismatched_seeds": mism,
+            "c_error_calls": sum(e["c_error_calls"] for e in per), "per_episode": per, "pass": not mism}
+
+
+# ------------------------------------------------------------------------------------------ latency
+def measure_latency(c_ctrl: CController, ort_ctrl: OnnxRuntimeController, inputs: np.ndarray, calls: int) -> dict:
+    rng = np.random.default_rng(11)
+    x = np.asarray(inputs, dtype=np.float64)
+    x = x[rng.integers(0, len(x), size=calls)]  # inputs vary call to call, drawn before timing
+    feeds = [{ort_ctrl.input_name: x[i:i + 1].astype(ort_ctrl.in_dtype)} for i in range(calls)]
+    run, out = ort_ctrl.session.run, [ort_ctrl.output_name]
+    return {"c_cffi": stats(time_c_cffi(c_ctrl, x)),
+            "c_native": native_bench(c_ctrl.info.c_dir, calls, c_ctrl.built.flags),
+            "onnxruntime": stats(_timed_loop(lambda f: run(out, f), feeds, calls))}
+
+
+# ------------------------------------------------------------------------------------------ the run
+def run_foreign_sil(onnx: str | os.PathLike, c_dir: str | os.PathLike, env_id: str | None = None,
+                    episodes: int = 5, samples: int = 10000, seed: int = 2026, latency_calls: int = 100000,
+                    out_dir: str | os.PathLike | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """Open loop, closed loop (with env_id) and latency of the C in c_dir against ONNX Runtime on `onnx`."""
+    say = log or (lambda s: None)
+    if samples < 16 or latency_calls <= 0 or episodes <= 0:
+        raise ForeignSilError(f"samples must be >= 16, latency calls and episodes positive (got {samples}, "
+                              f"{latency_calls}, {episodes})")
+    timings: dict[str, float] = {}
+    notes: list[str] = []
+    t = time.perf_counter()
+    c_ctrl = CController(c_dir)
+    ort_ctrl = OnnxRuntimeController(onnx)
+    timings["build_s"] = time.perf_counter() - t
+    n_out_ort = int(ort_ctrl.session.get_outputs()[0].shape[-1])
+    if (ort_ctrl.n_in, n_out_ort) != (c_ctrl.n_in, c_ctrl.n_out):
+        raise ForeignSilError(f"{onnx} maps {ort_ctrl.n_in} -> {n_out_ort} values, the C in {c_dir} "
+                              f"{c_ctrl.n_in} -> {c_ctrl.n_out}: not generated from this model")
+    from rpod.export.provenance import sha256_file
+
+    sha = sha256_file(onnx)
+    sha_c = c_ctrl.info.manifest.get("onnx", {}).get("sha256")
+    if sha_c and sha_c != sha:
+        notes.append(f"{c_dir} was generated from ONNX sha256 {sha_c[:12]}..., not from {onnx} ({sha[:12]}...)")
+    say(f"C controller {c_ctrl.info.prefix} ({c_ctrl.info.precision}) "
+        f"{'from the cache' if c_ctrl.built.cached else 'compiled'}: {c_ctrl.built.path}")
+
+    t = time.perf_counter()
+    envelope, lo, hi = _box(c_ctrl, env_id, notes)
+    groups = box_samples(lo, hi, samples, seed)
+    ol = open_loop(c_ctrl, ort_ctrl, groups, envelope, c_ctrl.info.output_limits)
+    timings["open_loop_s"] = time.perf_counter() - t
+    say(f"open loop: {ol['samples']} inputs, {ol['mismatches']} beyond tolerance, worst error "
+        f"{ol['worst_fraction_of_tolerance']:.3f} of tolerance")
+
+    cl = None
+    if env_id is not None:
+        t = time.perf_counter()
+        cl = closed_loop(c_ctrl, ort_ctrl, env_id, episodes, seed)
+        timings["closed_loop_s"] = time.perf_counter() - t
+        say(f"closed loop: {episodes} episodes of {env_id}, {cl['episode_mismatches']} mismatches, max return "
+            f"difference {cl['max_return_diff']:.3g}")
+
+    t = time.perf_counter()
+    say(f"latency: {latency_calls:,} timed calls per path (C via cffi, C native, ONNX Runtime)")
+    lat_full = measure_latency(c_ctrl, ort_ctrl, np.concatenate(list(groups.values())), latency_calls)
+    timings["latency_s"] = time.perf_counter() - t
+    latency = {k: {s: float(v[s]) for s in LATENCY_KEYS} for k, v in lat_full.items()}
+    latency_pass = all(latency[k]["p99"] <= BUDGET_NS for k in BUDGET_PATHS)
+
+    failed = [f"open_loop.{k}" for k, v in ol["checks"].items() if not v]
+    if cl is not None and not cl["pass"]:
+        failed.append(f"closed_loop.episode_mismatches ({cl['episode_mismatches']}: seeds {cl['mismatched_seeds']})")
+    failed += [f"latency.{k} (p99 {latency[k]['p99']:.0f} ns > {BUDGET_NS} ns)" for k in BUDGET_PATHS
+               if latency[k]["p99"] > BUDGET_NS]
+    result = {
+        "mode": "foreign", "onnx": str(onnx), "onnx_sha256": sha, "c_dir": str(c_ctrl.info.c_dir),
+        "prefix": c_ctrl.info.prefix, "precision": c_ctrl.info.precision, "env": env_id, "seed": int(seed),
+        "open_loop": ol, "closed_loop": cl, "latency_ns": latency, "latency_details": lat_full,
+        "budget_ns": BUDGET_NS, "latency_pass": bool(latency_pass),
+        "pass": bool(ol["pass"] and (cl is None or cl["pass"]) and latency_pass), "failed": failed,
+        "notes": notes, "flags": list(c_ctrl.built.flags), "compiler": c_ctrl.built.compiler,
+        "machine": machine_info(), "timings_s": timings,
+    }
+    if out_dir is not None:
+        from rpod.cli import write_json
+        from rpod.fileio import write_text_atomic
+
+        out = Path(out_dir)
+        write_json(out / "sil.json", result)
+        write_text_atomic(out / "report.md", "# SIL: generated C vs ONNX Runtime\n\n```\n"
+                          + "\n".join(summary_lines(result)) + "\n```\n")
+        result["files"] = {"json": "sil.json", "report": "report.md"}
+    return result
+
+
+def summary_lines(r: dict) -> list[str]:
+    """A short human summary of a run_foreign_sil result."""
+    ok = lambda b: "pass" if b else "FAIL"  # noqa: E731
+    ol, cl, lat = r["open_loop"], r["closed_loop"], r["latency_ns"]
+    lines = [f"open loop   {ok(ol['pass'])}: {ol['samples']:,} inputs ({', '.join(f'{k} {v}' for k, v in ol['groups'].items())}); "
+             f"{ol['mismatches']} beyond tolerance, worst C vs ONNX Runtime {ol['worst_fraction_of_tolerance']:.3f} "
+             f"of tolerance ({ol['tolerance_basis']}); statuses {ol['status_counts']}, "
+             f"{ol['status_mismatches']} envelope-status mismatches"]
+    if cl is not None:
+        lines.append(f"closed loop {ok(cl['pass'])}: {cl['episodes']} episodes of {cl['env']}, "
+                     f"{cl['episode_mismatches']} mismatches; returns C {_fmt(cl['returns_c'])} / ONNX Runtime "
+                     f"{_fmt(cl['returns_onnx'])}; max return difference {cl['max_return_diff']:.3g}, "
+                     f"max observation deviation {cl['max_obs_dev']:.3g}")
+    lines.append(f"latency     {ok(r['latency_pass'])}: median / p99 / max us per call (budget "
+                 f"{r['budget_ns'] / 1e3:.0f} us on p99 of C):")
+    for k in ("c_native", "c_cffi", "onnxruntime"):
+        v = lat[k]
+        lines.append(f"  {k:<12} {v['median'] / 1e3:9.2f} {v['p99'] / 1e3:9.2f} {v['max'] / 1e3:10.2f}")
+    lines += [f"note: {n}" for n in r.get("notes", [])]
+    lines.append(f"SIL {'PASSED' if r['pass'] else 'FAILED: ' + '; '.join(r['failed'])}")
+    return lines
+
+
+def _fmt(v: list[float]) -> str:
+    shown = ", ".join(f"{x:.2f}" for x in v[:5])
+    return f"[{shown}{', ...' if len(v) > 5 else ''}]"
