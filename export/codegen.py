@@ -592,5 +592,9 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     prog = build_program(model)
     io = read_io_info(prog)
     files, manifest = _render(prog, io, _PRECISIONS[precision], prefix, onnx_sha)
+    from .provenance import model_provenance, narrowing  # issue 15: external-data hashes, double -> float
+
+    manifest.update(provenance=model_provenance(path), narrowing=narrowing(model, precision))
+    files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
     _write_atomic(Path(out_dir), files)
     return manifest

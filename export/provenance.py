@@ -73,7 +73,8 @@ def external_locations(model: onnx.ModelProto) -> list[str]:
 
 
 def model_provenance(onnx_path: str | os.PathLike) -> dict:
-    """{"model": {"file", "sha256", "bytes"}, "external_data": [{"location", "sha256", "bytes"}, ...]}."""
+    """{"model": {"sha256", "bytes"}, "external_data": [{"location", "sha256", "bytes"}, ...]}: no paths, so the
+    record (and codegen's manifest) depends on the model's bytes only."""
     p = Path(onnx_path)
     if not p.is_file():
         raise FileNotFoundError(2, "no such file", str(p))
@@ -90,7 +91,7 @@ def model_provenance(onnx_path: str | os.PathLike) -> dict:
         if not f.is_file():
             raise ProvenanceError(f"{p}: external data file {loc!r} is missing (expected {f})")
         files.append({"location": loc, "sha256": sha256_file(f), "bytes": f.stat().st_size})
-    return {"model": {"file": p.name, "sha256": sha256_file(p), "bytes": p.stat().st_size}, "external_data": files}
+    return {"model": {"sha256": sha256_file(p), "bytes": p.stat().st_size}, "external_data": files}
 
 
 # ------------------------------------------------------------------------------------------ narrowing

@@ -47,13 +47,18 @@ def _export_sb3(args: argparse.Namespace) -> dict:
 
 
 def cmd_codegen(args: argparse.Namespace) -> dict:
+    from rpod.errors import RpodError
     from rpod.export.codegen import CodegenError, generate
 
     try:
         manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision)
-    except CodegenError as exc:
+    except (CodegenError, RpodError) as exc:
         raise CommandError(str(exc)) from None
     print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}), Makefile, manifest.json")
+    if manifest.get("narrowing"):
+        import sys
+
+        print(f"rpod codegen: warning: {manifest['narrowing']['message']}", file=sys.stderr)
     return manifest
 
 

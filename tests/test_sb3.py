@@ -162,6 +162,23 @@ def test_td3_export_matches_predict(models, tmp_path):
     assert len(m.graph.input) == 1 and len(m.graph.output) == 1  # the actor only
 
 
+@pytest.mark.parametrize("algo, kwargs", [
+    ("A2C", {}),
+    ("PPO", {"use_sde": True, "policy_kwargs": {"squash_output": True, "net_arch": [32]}}),  # tanh + unscale
+    ("SAC", {"use_sde": True, "policy_kwargs": {"net_arch": [32]}}),  # gSDE: mu ends in a Hardtanh clip
+])
+def test_other_actor_variants_match_predict(tmp_path, algo, kwargs):
+    """Untrained models are enough: the export must be SB3's predict for any weights."""
+    cls = getattr(sb3, algo)
+    cls("MlpPolicy", "MountainCarContinuous-v0", seed=7, **kwargs).save(tmp_path / "m.zip")
+    res = export_sb3(tmp_path / "m.zip", tmp_path / "m.onnx")
+    model = cls.load(tmp_path / "m.zip", device="cpu")
+    rng = np.random.default_rng(2)
+    obs = rng.uniform([-1.5, -0.1], [0.8, 0.1], (2000, 2)).astype(np.float32)
+    want = model.predict(obs, deterministic=True)[0]
+    assert res["algorithm"] == algo and np.abs(_ort(tmp_path / "m.onnx", obs) - want).max() <= 1e-5
+
+
 @pytest.mark.parametrize("name, words", [("dqn.zip", "a DQN model"), ("ppo_discrete.zip", "Discrete action space")])
 def test_unsupported_models_are_refused(models, tmp_path, capsys, name, words):
     out = tmp_path / "x.onnx"
@@ -315,6 +332,9 @@ def test_every_external_data_file_is_hashed(tmp_path):
     c2 = tmp_path.parent / f"{tmp_path.name}_c2"
     assert main(["codegen", str(p), "--out", str(c2), "--quiet"]) == 0
     assert (c1 / "rpod_policy.c").read_bytes() != (c2 / "rpod_policy.c").read_bytes()
+    m1, m2 = (json.loads((c / "manifest.json").read_text()) for c in (c1, c2))
+    assert m1["provenance"] == prov and m2["provenance"] == prov2  # codegen's manifest records every file
+    assert m1["onnx"]["sha256"] == m2["onnx"]["sha256"]  # ... which the .onnx hash alone does not see
     w.unlink()
     with pytest.raises(ProvenanceError, match=f"external data file '{w.name}' is missing"):
         model_provenance(p)
@@ -332,7 +352,7 @@ def test_external_data_outside_the_model_folder_is_refused(tmp_path):
         model_provenance(p)
 
 
-def test_double_to_float_narrowing_is_detected(tmp_path):
+def test_double_to_float_narrowing_is_detected(tmp_path, capsys):
     d = _plain_mlp(tmp_path / "d.onnx", dtype=np.float64)
     f = _plain_mlp(tmp_path / "f.onnx")
     vals = double_values(d)
@@ -340,3 +360,11 @@ def test_double_to_float_narrowing_is_detected(tmp_path):
     n = narrowing(d, "float")
     assert n["from"] == "double" and "--precision float narrows it" in n["message"]
     assert narrowing(d, "double") is None and narrowing(f, "float") is None and double_values(f) == []
+    # reported by `rpod codegen` on the command line and in the manifest
+    assert main(["codegen", str(tmp_path / "d.onnx"), "--out", str(tmp_path / "c"), "--precision", "float"]) == 0
+    assert "warning: the model computes in double" in capsys.readouterr().err
+    man = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert man["narrowing"]["values"] == vals
+    assert main(["codegen", str(tmp_path / "d.onnx"), "--out", str(tmp_path / "c"), "--precision", "double"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert json.loads((tmp_path / "c" / "manifest.json").read_text())["narrowing"] is None
