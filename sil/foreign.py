@@ -130,6 +130,17 @@ def _make_env(env_id: str):
     return env
 
 
+def _env_for(env_id: str, c_ctrl: CController):
+    """The environment, checked to have as many observations and actions as the controller has inputs and outputs."""
+    env = _make_env(env_id)
+    n_obs, n_act = env.observation_space.shape[0], env.action_space.shape[0]
+    if (n_obs, n_act) != (c_ctrl.n_in, c_ctrl.n_out):
+        env.close()
+        raise ForeignSilError(f"{env_id} has {n_obs} observations and {n_act} actions, the C controller "
+                              f"{c_ctrl.n_in} inputs and {c_ctrl.n_out} outputs")
+    return env
+
+
 def fly(env, controller: Callable[[np.ndarray], np.ndarray], seed: int, max_steps: int,
         status_of: Callable[[], np.ndarray] | None = None) -> dict:
     """One episode from env.reset(seed=seed): observations (T+1, n), actions (T, m), return, termination."""
@@ -151,12 +162,8 @@ def fly(env, controller: Callable[[np.ndarray], np.ndarray], seed: int, max_step
 
 
 def closed_loop(c_ctrl: CController, ort_ctrl, env_id: str, episodes: int, seed: int) -> dict:
-    env_c, env_o = _make_env(env_id), _make_env(env_id)
+    env_c, env_o = _env_for(env_id, c_ctrl), _env_for(env_id, c_ctrl)
     try:
-        n_obs, n_act = env_c.observation_space.shape[0], env_c.action_space.shape[0]
-        if (n_obs, n_act) != (c_ctrl.n_in, c_ctrl.n_out):
-            raise ForeignSilError(f"{env_id} has {n_obs} observations and {n_act} actions, the C controller "
-                                  f"{c_ctrl.n_in} inputs and {c_ctrl.n_out} outputs")
         limit = env_c.spec.max_episode_steps if env_c.spec is not None else None
         max_steps = int(limit) if limit else MAX_STEPS
         per = []
@@ -215,7 +222,8 @@ def run_foreign_sil(onnx: str | os.PathLike, c_dir: str | os.PathLike, env_id: s
     c_ctrl = CController(c_dir)
     ort_ctrl = OnnxRuntimeController(onnx)
     timings["build_s"] = time.perf_counter() - t
-    n_out_ort = int(ort_ctrl.session.get_outputs()[0].shape[-1])
+    last = ort_ctrl.session.get_outputs()[0].shape[-1]
+    n_out_ort = int(last) if isinstance(last, int) else c_ctrl.n_out  # a symbolic size is checked on the outputs
     if (ort_ctrl.n_in, n_out_ort) != (c_ctrl.n_in, c_ctrl.n_out):
         raise ForeignSilError(f"{onnx} maps {ort_ctrl.n_in} -> {n_out_ort} values, the C in {c_dir} "
                               f"{c_ctrl.n_in} -> {c_ctrl.n_out}: not generated from this model")
@@ -227,6 +235,9 @@ def run_foreign_sil(onnx: str | os.PathLike, c_dir: str | os.PathLike, env_id: s
         notes.append(f"{c_dir} was generated from ONNX sha256 {sha_c[:12]}..., not from {onnx} ({sha[:12]}...)")
     say(f"C controller {c_ctrl.info.prefix} ({c_ctrl.info.precision}) "
         f"{'from the cache' if c_ctrl.built.cached else 'compiled'}: {c_ctrl.built.path}")
+
+    if env_id is not None:  # a usable environment of the controller's dimensions, before any work
+        _env_for(env_id, c_ctrl).close()
 
     t = time.perf_counter()
     envelope, lo, hi = _box(c_ctrl, env_id, notes)

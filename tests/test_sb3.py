@@ -301,6 +301,26 @@ def test_foreign_sil_catches_c_from_another_model(tmp_path, capsys):
     assert "failed checks: open_loop.max_abs_err_c_vs_onnx" in capsys.readouterr().err
 
 
+def test_foreign_sil_open_loop_only_and_bad_envs(tmp_path, capsys):
+    p = tmp_path / "m.onnx"
+    _plain_mlp(p, n_in=4, n_out=2)  # no envelope, no names: inputs drawn from [-1, 1], tolerance from the outputs
+    assert main(["codegen", str(p), "--out", str(tmp_path / "c"), "--quiet"]) == 0
+    args = ["sil", "--onnx", str(p), "--c-dir", str(tmp_path / "c"), "--samples", "400", "--latency-calls", "300",
+            "--quiet", "--json", str(tmp_path / "r.json")]
+    assert main(args) == 0
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["closed_loop"] is None and r["open_loop"]["mismatches"] == 0 and r["open_loop"]["envelope"] is False
+    assert r["open_loop"]["status_counts"] == {"0": 400}  # no envelope: never WARN_ENVELOPE
+    assert any("no envelope" in n for n in r["notes"]) and "no output limits" in r["open_loop"]["tolerance_basis"]
+    capsys.readouterr()
+    assert main(args + ["--env", "CartPole-v1"]) == 1
+    assert "CartPole-v1: the action space is Discrete(2); `rpod sil --env` needs 1-D Box spaces" in \
+        capsys.readouterr().err
+    assert main(args + ["--env", "Pendulum-v1"]) == 1
+    assert "Pendulum-v1 has 3 observations and 1 actions, the C controller 4 inputs and 2 outputs" in \
+        capsys.readouterr().err
+
+
 def test_sil_env_without_onnx_is_refused(capsys):
     assert main(["sil", "--c-dir", "nowhere", "--env", "Pendulum-v1"]) == 1
     assert "--env and --episodes compare C with ONNX Runtime" in capsys.readouterr().err
