@@ -7,6 +7,9 @@ rpod's own `export` carries them; a foreign model gets them from `rpod export --
 
 Box file (JSON): {"lo": [...], "hi": [...]} (finite, one value per input, lo <= hi), optionally
 "inputs" / "outputs": [{"name": ..., "unit": ...}, ...], "output_limits": [...] and "source": "...".
+
+Output limits (`rpod.output_limits`, "saturated to +-limit" in the header) are written for a symmetric
+action box only; the box itself, symmetric or not, goes to `rpod.output_box`.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ KEY_OUTPUTS = "rpod.outputs"
 KEY_OUTPUT_LIMITS = "rpod.output_limits"
 KEY_ENVELOPE = "rpod.envelope"
 KEY_VERSION = "rpod.version"
+KEY_OUTPUT_BOX = "rpod.output_box"  # {"lo", "hi"} of the outputs (an action box), also where it is asymmetric
 
 # Names and units of the observations and actions of Gymnasium environments whose documentation gives them.
 KNOWN_ENV_IO: dict[str, tuple[list[tuple[str, str]], list[tuple[str, str]]]] = {
@@ -93,7 +97,7 @@ def set_metadata(model: onnx.ModelProto, values: dict[str, str]) -> None:
 
 
 def io_metadata(inputs: list[dict[str, str]], outputs: list[dict[str, str]], envelope: dict | None,
-                output_limits: list[float] | None) -> dict[str, str]:
+                output_limits: list[float] | None, out_box: dict | None = None) -> dict[str, str]:
     """The rpod.* metadata values (JSON text) for the given I/O description."""
     import rpod
 
@@ -102,15 +106,25 @@ def io_metadata(inputs: list[dict[str, str]], outputs: list[dict[str, str]], env
         meta[KEY_ENVELOPE] = json.dumps(envelope)
     if output_limits is not None:
         meta[KEY_OUTPUT_LIMITS] = json.dumps([float(v) for v in output_limits])
+    if out_box is not None:
+        meta[KEY_OUTPUT_BOX] = json.dumps(out_box)
     return meta
 
 
 def output_limits_from_box(low: np.ndarray, high: np.ndarray) -> list[float] | None:
-    """Per-output magnitude limits max(|low|, |high|) of a bounded action box (None if any is unbounded)."""
+    """Per-output limits of a bounded, symmetric (low == -high) action box; None otherwise."""
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    if not (np.isfinite(low).all() and np.isfinite(high).all() and np.array_equal(low, -high) and (high > 0).all()):
+        return None
+    return [float(v) for v in high]
+
+
+def output_box(low: np.ndarray, high: np.ndarray) -> dict | None:
+    """{"lo", "hi"} of a bounded action box (None if any component is unbounded)."""
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
         return None
-    return [float(v) for v in np.maximum(np.abs(low), np.abs(high))]
+    return {"lo": [float(v) for v in low], "hi": [float(v) for v in high]}
 
 
 # ---------------------------------------------------------------------------------------------- sources
@@ -127,7 +141,7 @@ def read_box_file(path: str | Path, n_in: int, n_out: int) -> dict:
         raise AnnotateError(f'{p}: a box file is a JSON object {{"lo": [...], "hi": [...]}}')
     lo, hi = check_box(data["lo"], data["hi"], n_in, str(p))
     out = {"envelope": {"lo": lo, "hi": hi, "source": str(data.get("source", f"box file {p.name}"))},
-           "inputs": None, "outputs": None, "output_limits": None}
+           "inputs": None, "outputs": None, "output_limits": None, "output_box": None}
     for key, n in (("inputs", n_in), ("outputs", n_out)):
         if key in data:
             v = data[key]
@@ -183,7 +197,7 @@ def from_env(env_id: str, n_in: int | None = None, n_out: int | None = None) -> 
     return {"envelope": {"lo": lo, "hi": hi, "source": f"observation space of Gymnasium {env_id}"},
             "inputs": io_entries(known[0] if known else None, obs.shape[0], "obs"),
             "outputs": io_entries(known[1] if known else None, act.shape[0], "action"),
-            "output_limits": output_limits_from_box(act.low, act.high)}
+            "output_limits": output_limits_from_box(act.low, act.high), "output_box": output_box(act.low, act.high)}
 
 
 # ---------------------------------------------------------------------------------------------- command
@@ -217,7 +231,7 @@ def annotate_file(model_path: str | Path, box: str | Path | None = None, env_id:
     limits = info["output_limits"]
     if limits is None and KEY_OUTPUT_LIMITS in old:
         limits = json.loads(old[KEY_OUTPUT_LIMITS])
-    set_metadata(model, io_metadata(inputs, outputs, info["envelope"], limits))
+    set_metadata(model, io_metadata(inputs, outputs, info["envelope"], limits, info["output_box"]))
     write_bytes_atomic(dst, model.SerializeToString())
     return {"onnx": str(dst), "from": str(box) if box is not None else f"gymnasium:{env_id}",
             "envelope": info["envelope"], "inputs": inputs, "outputs": outputs, "output_limits": limits}

@@ -41,7 +41,8 @@ from torch import nn
 from rpod.errors import RpodError
 from rpod.export.box_samples import box_samples
 from rpod.export.annotate import (
-    AnnotateError, check_box, io_entries, io_metadata, output_limits_from_box, read_box_file, set_metadata,
+    AnnotateError, check_box, io_entries, io_metadata, output_box, output_limits_from_box, read_box_file,
+    set_metadata,
 )
 
 OPSET = 17
@@ -265,7 +266,7 @@ def export_sb3(model_zip: str | Path, out: str | Path, vecnormalize: str | Path 
                     f"{' with VecNormalize observation normalisation' if vn is not None else ''}: "
                     "raw observation -> action as the environment receives it")
     del m.metadata_props[:]
-    meta = io_metadata(inputs, outputs, env_box, limits)
+    meta = io_metadata(inputs, outputs, env_box, limits, output_box(act_space.low, act_space.high))
     meta.update({"rpod.source": f"stable-baselines3 {_sb3().__version__} {algo}",
                  "rpod.checkpoint_sha256": _sha256(model_zip)})
     if vn is not None:

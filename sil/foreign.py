@@ -5,7 +5,8 @@
 * open loop - inputs from the envelope box (the manifest's; else the environment's bounded observation box;
   else [-1, 1] per input, noted): inside it, on its faces, at its corners and outside it
   (rpod.export.box_samples). Per output, |C - ONNX Runtime| must stay within TOLERANCE_FRACTION of the
-  output limit (the manifest's; else of max(1, max |ONNX Runtime output|)); the C must report no error on
+  output limit (the manifest's; else of the half-width of the recorded output box, rpod.output_box; else of
+  max(1, max |ONNX Runtime output|)); the C must report no error on
   any finite input, and WARN_ENVELOPE exactly where an independent numpy test says the input is outside
   the envelope (OK everywhere when there is none).
 * closed loop (with --env, any Gymnasium environment with a Box observation and action space) - the same
@@ -79,6 +80,20 @@ def _box(c_ctrl: CController, env_id: str | None, notes: list[str]) -> tuple[dic
     return None, -np.ones(n), np.ones(n)
 
 
+def _output_box(c_ctrl: CController) -> dict | None:
+    """The action box rpod's metadata recorded (rpod.output_box), if any and if usable as a tolerance basis."""
+    import json
+
+    text = c_ctrl.info.manifest.get("metadata", {}).get("rpod.output_box")
+    try:
+        box = json.loads(text) if text else None
+        lo, hi = np.asarray(box["lo"], float), np.asarray(box["hi"], float)
+    except (ValueError, TypeError, KeyError):
+        return None
+    ok = lo.shape == hi.shape == (c_ctrl.n_out,) and np.isfinite(lo).all() and np.isfinite(hi).all() and (hi > lo).all()
+    return box if ok else None
+
+
 def open_loop(c_ctrl: CController, ort_ctrl, groups: dict[str, np.ndarray], envelope: dict | None,
               limits: list[float] | None) -> dict:
     x = np.concatenate(list(groups.values()))
@@ -86,8 +101,12 @@ def open_loop(c_ctrl: CController, ort_ctrl, groups: dict[str, np.ndarray], enve
     a_c, status = c_ctrl.run(x)
     a_c = a_c.astype(np.float64)
     a_o = np.asarray(ort_ctrl(x), dtype=np.float64).reshape(len(x), -1)
+    box = _output_box(c_ctrl)
     if limits is not None:
         scale, tol_basis = np.asarray(limits, float), "1e-5 x output limit"
+    elif box is not None:
+        scale, tol_basis = 0.5 * (np.asarray(box["hi"], float) - np.asarray(box["lo"], float)), \
+            "1e-5 x half-width of the output box"
     else:
         scale, tol_basis = np.maximum(1.0, np.abs(a_o[np.isfinite(a_o).all(1)]).max(0, initial=0.0)), \
             "1e-5 x max(1, max |ONNX Runtime output|) (no output limits known)"

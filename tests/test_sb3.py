@@ -223,6 +223,29 @@ def test_unbounded_observations_need_an_envelope_file(tmp_path):
     assert res["outputs"] == [{"name": "action0", "unit": ""}]
 
 
+class _Throttle(_Unbounded):
+    observation_space = gym.spaces.Box(-2.0, 2.0, (2,), np.float32)
+    action_space = gym.spaces.Box(np.array([0.0, -1.0], np.float32), np.array([1.0, 3.0], np.float32))
+
+
+def test_asymmetric_action_box_keeps_its_bounds(tmp_path):
+    """An action box [0, 1] x [-1, 3]: no '+-limit' claim, the box recorded, the SIL tolerance from its half-width."""
+    sb3.TD3("MlpPolicy", _Throttle(), seed=0, policy_kwargs={"net_arch": [16]}).save(tmp_path / "t.zip")
+    res = export_sb3(tmp_path / "t.zip", tmp_path / "t.onnx")
+    meta = {q.key: q.value for q in onnx.load(str(tmp_path / "t.onnx")).metadata_props}
+    assert res["output_limits"] is None and "rpod.output_limits" not in meta
+    assert json.loads(meta["rpod.output_box"]) == {"lo": [0.0, -1.0], "hi": [1.0, 3.0]}
+    obs = np.random.default_rng(0).uniform(-3, 3, (500, 2)).astype(np.float32)
+    a = _ort(tmp_path / "t.onnx", obs)
+    assert (a[:, 0] >= 0).all() and (a[:, 0] <= 1).all() and (a[:, 1] >= -1).all() and (a[:, 1] <= 3).all()
+    assert main(["codegen", str(tmp_path / "t.onnx"), "--out", str(tmp_path / "c"), "--quiet"]) == 0
+    assert "saturated to" not in (tmp_path / "c" / "rpod_policy.h").read_text()
+    assert main(["sil", "--onnx", str(tmp_path / "t.onnx"), "--c-dir", str(tmp_path / "c"), "--samples", "400",
+                 "--latency-calls", "300", "--quiet", "--json", str(tmp_path / "r.json")]) == 0
+    ol = json.loads((tmp_path / "r.json").read_text())["open_loop"]
+    assert ol["tolerance"] == pytest.approx([0.5e-5, 2e-5]) and "half-width" in ol["tolerance_basis"]
+
+
 # ------------------------------------------------------------------------------------------ rpod envelope
 def _plain_mlp(path, n_in=3, n_out=1, seed=0, dtype=np.float32, external=False):
     """A small foreign ONNX MLP (not from rpod): Gemm -> Tanh -> Gemm."""
