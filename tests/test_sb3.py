@@ -91,6 +91,7 @@ def models(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_sac_end_to_end_export_codegen_sil_env(models, tmp_path):
     """SAC: export --from-sb3 -> codegen -> sil --env: 0 open-loop mismatches, C returns == SB3 predict returns."""
     onnx_path, c_dir, res = tmp_path / "sac.onnx", tmp_path / "c", tmp_path / "sil.json"
@@ -110,6 +111,7 @@ def test_sac_end_to_end_export_codegen_sil_env(models, tmp_path):
         assert abs(ret_c - want) <= 1e-6 * max(1.0, abs(want)), (k, ret_c, want)
 
 
+@pytest.mark.slow
 def test_doc_example_runs_end_to_end(tmp_path):
     """docs/your_own_policy.md: its example (PPO + VecNormalize on Pendulum) runs as written and passes."""
     blocks = re.findall(r"```bash\n(.*?)```", DOC.read_text(), re.S)
