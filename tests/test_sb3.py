@@ -190,6 +190,16 @@ def test_unsupported_models_are_refused(models, tmp_path, capsys, name, words):
     assert len(err.strip().splitlines()) == 1
 
 
+def test_not_a_model_zip_is_a_one_line_error(tmp_path, capsys):
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"not a zip")
+    assert main(["export", "--from-sb3", str(junk), "--out", str(tmp_path / "j.onnx")]) == 1
+    err = capsys.readouterr().err
+    assert "junk.zip: not a Stable-Baselines3 model zip" in err and len(err.strip().splitlines()) == 1
+    assert main(["export", "--from-sb3", str(tmp_path / "none.zip"), "--out", str(tmp_path / "j.onnx")]) == 1
+    assert "none.zip: no such file" in capsys.readouterr().err and not (tmp_path / "j.onnx").exists()
+
+
 def test_a_disagreement_with_predict_is_refused(models, tmp_path, monkeypatch):
     import rpod.export.sb3 as mod
 
@@ -380,6 +390,13 @@ def test_every_external_data_file_is_hashed(tmp_path):
     m1, m2 = (json.loads((c / "manifest.json").read_text()) for c in (c1, c2))
     assert m1["provenance"] == prov and m2["provenance"] == prov2  # codegen's manifest records every file
     assert m1["onnx"]["sha256"] == m2["onnx"]["sha256"]  # ... which the .onnx hash alone does not see
+    # `rpod envelope` keeps the external data usable: in place yes, into another folder no
+    annotate_file(p, env_id="Pendulum-v1")
+    assert model_provenance(p)["external_data"] == prov2["external_data"]
+    assert json.loads({q.key: q.value for q in onnx.load(str(p)).metadata_props}["rpod.envelope"])["hi"][2] == 8.0
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(AnnotateError, match="external data files; write the annotated model into the same folder"):
+        annotate_file(p, env_id="Pendulum-v1", out=tmp_path / "sub" / "x.onnx")
     w.unlink()
     with pytest.raises(ProvenanceError, match=f"external data file '{w.name}' is missing"):
         model_provenance(p)
