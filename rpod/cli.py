@@ -99,12 +99,41 @@ def cmd_ship(args: argparse.Namespace) -> dict:
 
 # ---------------------------------------------------------------------------- export
 def cmd_export(args: argparse.Namespace) -> dict:
+    from rpod.errors import InputError
+
+    if args.from_sb3:
+        return _export_sb3(args)
+    if args.vecnormalize or args.envelope:
+        raise InputError("--vecnormalize and --envelope go with --from-sb3")
     from rpod.export.onnx_export import export_policy
 
-    res = export_policy(args.policy, args.out)
+    res = export_policy(args.policy or DEFAULT_POLICY, args.out)
     err = max(e / t for e, t in zip(res["max_abs_err"], res["tolerance"]))
     print(f"wrote {res['onnx']} (opset {res['opset']}, ops {', '.join(res['ops'])}); ONNX Runtime == Torch on "
           f"{res['verified_states']} states, worst error {err:.2g} of tolerance")
+    return res
+
+
+def _export_sb3(args: argparse.Namespace) -> dict:
+    from rpod.errors import InputError
+    from rpod.export.sb3 import export_sb3
+
+    if args.policy:
+        raise InputError("give either --policy or --from-sb3, not both")
+    res = export_sb3(args.from_sb3, args.out, vecnormalize=args.vecnormalize, envelope=args.envelope)
+    err = max(e / t for e, t in zip(res["max_abs_err"], res["tolerance"]))
+    print(f"wrote {res['onnx']} ({res['algorithm']} deterministic actor, opset {res['opset']}, ops "
+          f"{', '.join(res['ops'])}); ONNX Runtime == SB3 predict on {res['verified_observations']} observations, "
+          f"worst error {err:.2g} of tolerance")
+    return res
+
+
+def cmd_envelope(args: argparse.Namespace) -> dict:
+    from rpod.export.annotate import annotate_file
+
+    res = annotate_file(args.onnx, box=args.box, env_id=args.from_env, out=args.out)
+    print(f"wrote {res['onnx']}: envelope of {len(res['envelope']['lo'])} inputs from {res['from']}; inputs "
+          f"{', '.join(e['name'] for e in res['inputs'])}; outputs {', '.join(e['name'] for e in res['outputs'])}")
     return res
 
 
@@ -113,6 +142,8 @@ def cmd_codegen(args: argparse.Namespace) -> dict:
 
     manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision)
     print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}), Makefile, manifest.json")
+    if manifest["narrowing"]:
+        print(f"rpod codegen: warning: {manifest['narrowing']['message']}", file=sys.stderr)
     return manifest
 
 
@@ -126,12 +157,33 @@ def _print_sil(result: dict, command: str) -> None:
 
 
 def cmd_sil(args: argparse.Namespace) -> dict:
+    from rpod.errors import InputError
+
+    if args.policy is None and args.onnx:
+        return _sil_foreign(args)
+    if args.env or args.episodes is not None:
+        raise InputError("--env and --episodes compare C with ONNX Runtime: give --onnx MODEL without --policy")
     from rpod.sil.run import run_sil
 
-    res = run_sil(args.policy, args.c_dir, onnx=args.onnx, runs=args.runs, samples=args.samples, seed=args.seed,
+    res = run_sil(args.policy or DEFAULT_POLICY, args.c_dir, onnx=args.onnx, runs=args.runs, samples=args.samples, seed=args.seed,
                   out_dir=args.out, latency_calls=args.latency_calls,
                   log=None if args.quiet else (lambda s: print(s, flush=True)))
     _print_sil(res, "sil")
+    if args.out:
+        print(f"report: {args.out}/report.md")
+    return res
+
+
+def _sil_foreign(args: argparse.Namespace) -> dict:
+    """`rpod sil --onnx M --c-dir D [--env ID]` without --policy: the C against ONNX Runtime (rpod.sil.foreign)."""
+    from rpod.sil.foreign import run_foreign_sil, summary_lines
+
+    res = run_foreign_sil(args.onnx, args.c_dir, env_id=args.env, episodes=5 if args.episodes is None else args.episodes,
+                          samples=args.samples, seed=args.seed, latency_calls=args.latency_calls, out_dir=args.out,
+                          log=None if args.quiet else (lambda s: print(s, flush=True)))
+    print("\n".join(summary_lines(res)))
+    if not res["pass"]:
+        print(f"rpod sil: failed checks: {'; '.join(res['failed'])}", file=sys.stderr)
     if args.out:
         print(f"report: {args.out}/report.md")
     return res
@@ -206,11 +258,29 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_mc)
 
-    p = sub.add_parser("export", help="policy file -> verified ONNX model (scaling inside the graph)")
-    p.add_argument("--policy", default=str(DEFAULT_POLICY))
+    p = sub.add_parser("export", help="policy file (or Stable-Baselines3 model) -> verified ONNX model (scaling "
+                                      "inside the graph)")
+    p.add_argument("--policy", help=f"rpod policy file (default: {DEFAULT_POLICY.relative_to(REPO_ROOT)})")
+    p.add_argument("--from-sb3", metavar="MODEL.zip",
+                   help="export a Stable-Baselines3 PPO/A2C/SAC/TD3 model's deterministic actor instead")
+    p.add_argument("--vecnormalize", metavar="STATS.pkl",
+                   help="with --from-sb3: the model's VecNormalize statistics (normalisation inside the graph)")
+    p.add_argument("--envelope", metavar="FILE", help='with --from-sb3: the validated input box, JSON {"lo": [...], '
+                                                      '"hi": [...]} (needed where the observation space is unbounded)')
     p.add_argument("--out", required=True, help="ONNX file to write")
     _add_common(p)
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("envelope", help="add or replace the envelope, I/O names and units of any ONNX model")
+    p.add_argument("onnx", help="ONNX model (one input, one output)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--box", metavar="FILE", help='JSON {"lo": [...], "hi": [...]} (+ optional "inputs", "outputs", '
+                                                 '"output_limits")')
+    g.add_argument("--from-env", metavar="ENV_ID", help="a Gymnasium environment: its observation box, action limits "
+                                                        "and (where known) names and units")
+    p.add_argument("--out", help="ONNX file to write (default: the model, in place)")
+    _add_common(p)
+    p.set_defaults(func=cmd_envelope)
 
     p = sub.add_parser("codegen", help="ONNX MLP -> dependency-free C99 controller directory")
     p.add_argument("onnx", help="ONNX model (feed-forward MLP)")
@@ -221,9 +291,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_codegen)
 
     p = sub.add_parser("sil", help="software in the loop: generated C vs Torch vs ONNX Runtime, closed loop, latency")
-    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (the Torch reference)")
+    p.add_argument("--policy", help=f"policy file, the Torch reference (default: "
+                                    f"{DEFAULT_POLICY.relative_to(REPO_ROOT)}; with --onnx alone: none, the C is "
+                                    "compared with ONNX Runtime on that model)")
     p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output)")
     p.add_argument("--onnx", help="ONNX model to compare with (default: exported from --policy to a temp file)")
+    p.add_argument("--env", metavar="ENV_ID", help="with --onnx and no --policy: also fly closed-loop episodes of "
+                                                   "this Gymnasium environment with the C and with ONNX Runtime")
+    p.add_argument("--episodes", type=int, help="closed-loop episodes with --env (default: 5)")
     p.add_argument("--runs", type=int, default=200, help="closed-loop runs from the testing range (default: %(default)s)")
     p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2026)

@@ -5,7 +5,7 @@ in I, (n, 6) float64 (or (6,)):
 
 * `TorchPolicyController(policy.pt)` - the reference (rpod.train.policy), re-exported here;
   `TorchController` is the same with the one-state convenience;
-* `OnnxController(policy.onnx)` - ONNX Runtime, CPU, batched;
+* `OnnxController(policy.onnx)` - ONNX Runtime, CPU, batched, fed in the model's input precision;
 * `CController(c_dir)` - the generated C, built with cffi (rpod.sil.cbuild), batched in C through
   `step_batch`; `last_status` holds the status code of every state of the last call.
 
@@ -71,11 +71,12 @@ class OnnxController:
         self.input_name = inp[0].name
         self.output_name = self.session.get_outputs()[0].name
         self.n_in = int(inp[0].shape[-1])
+        self.in_dtype = np.float64 if inp[0].type == "tensor(double)" else np.float32
         self.path = p
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         a, single = _as_batch(x, self.n_in)
-        out = self.session.run([self.output_name], {self.input_name: a.astype(np.float32)})[0]
+        out = self.session.run([self.output_name], {self.input_name: a.astype(self.in_dtype)})[0]
         out = out.astype(np.float64)
         return out[0] if single else out
 
