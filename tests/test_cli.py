@@ -69,19 +69,25 @@ def test_bad_inputs_are_refused_cleanly(tmp_path):
 
 def test_help_lists_every_command():
     r = rpod("--help")
-    for cmd in ("train", "ship", "mc", "export", "codegen", "sil", "pipeline", "optimal", "report"):
+    for cmd in ("train", "ship", "mc", "export", "envelope", "codegen", "sil", "pipeline", "optimal", "report"):
         assert re.search(rf"^\s+{cmd}\s", r.stdout, flags=re.M), cmd
 
 
 def test_every_user_facing_error_derives_from_rpod_error():
     from rpod.config import ConfigError
     from rpod.errors import InputError, RpodError
+    from rpod.export.annotate import AnnotateError
+    from rpod.export.metadata import MetadataError
     from rpod.export.onnx_export import ExportError
     from rpod.export.onnx_graph import CodegenError
+    from rpod.export.provenance import ProvenanceError
+    from rpod.export.sb3 import SB3ExportError
     from rpod.sil.cbuild import CBuildError
+    from rpod.sil.foreign import ForeignSilError
     from rpod.train.checkpoint import CheckpointError
 
-    for cls in (ConfigError, CheckpointError, CBuildError, ExportError, CodegenError, InputError):
+    for cls in (ConfigError, CheckpointError, CBuildError, ExportError, CodegenError, InputError, MetadataError,
+                AnnotateError, ProvenanceError, SB3ExportError, ForeignSilError):
         assert issubclass(cls, RpodError) and not issubclass(cls, ValueError), cls
 
 
@@ -91,6 +97,12 @@ def test_every_user_facing_error_derives_from_rpod_error():
      "/nonexistent/p.onnx: no such file"),
     (["optimal", "--tf", "0.01", "--quiet"], "--tf must be at least one step"),
     (["optimal", "--case", "edge"], "unknown case 'edge'"),
+    (["export", "--vecnormalize", "s.pkl", "--out", "x.onnx"], "--vecnormalize and --envelope go with --from-sb3"),
+    (["export", "--policy", "p.pt", "--from-sb3", "m.zip", "--out", "x.onnx"], "either --policy or --from-sb3"),
+    (["sil", "--c-dir", "c", "--episodes", "3"], "--env and --episodes compare C with ONNX Runtime"),
+    (["sil", "--policy", "p.pt", "--onnx", "m.onnx", "--c-dir", "c", "--env", "Pendulum-v1"],
+     "give --onnx MODEL without --policy"),
+    (["envelope", "/nonexistent/m.onnx", "--from-env", "Pendulum-v1"], "/nonexistent/m.onnx: no such file"),
 ])
 def test_a_user_error_is_one_line_and_exit_1(argv, message, capsys):
     from rpod.cli import main

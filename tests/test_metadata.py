@@ -85,3 +85,31 @@ def test_codegen_reads_an_onnx_file_written_with_the_contract(tmp_path):
     assert man["output_limits"] == [2.0, 3.0] and man["envelope"] == {"lo": [-1.0, -2.0], "hi": [1.0, 2.0]}
     h = (tmp_path / "c" / "net.h").read_text()
     assert "in[1] b [s]" in h and "rpod.checkpoint_sha256:" in h and "rpod.inputs" not in h
+
+
+def test_io_metadata_of_a_foreign_model_and_update_keeps_other_entries():
+    m = helper.make_model(helper.make_graph([], "g", [], []))
+    M.write_metadata(m, {"producer.note": "kept", "rpod.envelope": '{"lo": [0.0], "hi": [9.0]}'})
+    entries = M.io_metadata(inputs=[{"name": "x", "unit": "m"}], outputs=[{"name": "u", "unit": "N"}],
+                            envelope={"lo": [-1.0], "hi": [1.0], "source": "box"}, output_limits=None,
+                            output_box={"lo": [0.0], "hi": [2.0]}, version="0.1.0")
+    assert entries == {"rpod.inputs": '[{"name": "x", "unit": "m"}]', "rpod.outputs": '[{"name": "u", "unit": "N"}]',
+                       "rpod.version": "0.1.0", "rpod.envelope": '{"lo": [-1.0], "hi": [1.0], "source": "box"}',
+                       "rpod.output_box": '{"lo": [0.0], "hi": [2.0]}'}  # no limits: the box is not symmetric
+    M.update_metadata(m, entries)
+    props = [(p.key, p.value) for p in m.metadata_props]
+    assert props[0] == ("producer.note", "kept") and props[1] == ("rpod.envelope", entries["rpod.envelope"])
+    meta = M.read_metadata(m)
+    assert M.read_output_box(meta, 1) == {"lo": [0.0], "hi": [2.0]} and M.read_output_limits(meta, 1) is None
+    assert M.read_output_box({}, 1) is None
+    assert [k for k, _ in M.provenance(meta)] == ["rpod.output_box", "rpod.version"]  # a header comment line
+
+
+@pytest.mark.parametrize("value, message", [
+    ('{"lo": [0, 0]}', "rpod.output_box must be a JSON object"),
+    ('{"lo": [1, 0], "hi": [0, 1]}', r"rpod.output_box has lo > hi for outputs \[0\]"),
+    ('{"lo": [0], "hi": [1]}', "rpod.output_box.lo must hold 2 numbers"),
+])
+def test_bad_output_box_is_a_user_error(value, message):
+    with pytest.raises(M.MetadataError, match=message):
+        M.read_output_box({"rpod.output_box": value}, 2)

@@ -398,6 +398,11 @@ def test_every_external_data_file_is_hashed(tmp_path):
     m1, m2 = (json.loads((c / "manifest.json").read_text()) for c in (c1, c2))
     assert m1["provenance"] == prov and m2["provenance"] == prov2  # codegen's manifest records every file
     assert m1["onnx"]["sha256"] == m2["onnx"]["sha256"]  # ... which the .onnx hash alone does not see
+    h1, h2 = ((c / "rpod_policy.h").read_text() for c in (c1, c2))  # and the header lists every file's hash
+    for h, p_ in ((h1, prov), (h2, prov2)):
+        for e in p_["external_data"]:
+            assert f'external data "{e["location"]}": sha256 {e["sha256"]}' in h
+    assert h1 != h2
     # `rpod envelope` keeps the external data usable: in place yes, into another folder no
     annotate_file(p, env_id="Pendulum-v1")
     assert model_provenance(p)["external_data"] == prov2["external_data"]
