@@ -37,7 +37,7 @@ import jinja2
 
 from rpod import __version__
 
-from . import kernels, metadata, passes
+from . import kernels, metadata, passes, provenance
 from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
 from .ir import CodegenError, Program, Ref
 from .metadata import IOInfo, MetadataError
@@ -93,8 +93,11 @@ def _index_macros(items: list[dict[str, str]], stem: str) -> list[tuple[str, int
     return [(f"{stem}_{s}", i) for i, s in enumerate(idents)]
 
 
-def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
+def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, Any],
             narrowed: dict[str, Any] | None) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """All output files in memory and the manifest. `prov` is provenance.model_provenance() of the model
+    (its sha256 and that of every external-data file), `narrowed` the double -> float record or None."""
+    onnx_sha = prov["model"]["sha256"]
     analysis = passes.analyse(prog, prec.pad)
     em = Emitter(prog, analysis, prec)
     em.emit()
@@ -120,6 +123,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
     ctx = {
         "prefix": prefix, "P": P, "T": prec.ctype, "sfx": prec.sfx, "precision": prec.name,
         "generator": GENERATOR_NAME, "version": version, "sha256": onnx_sha,
+        "external_data": [{"location": comment(e["location"]), "sha256": e["sha256"]} for e in prov["external_data"]],
         "n_in": prog.n_in, "n_out": prog.n_out,
         "inputs": [{"name": comment(v["name"]), "unit": comment(v["unit"])} for v in io.inputs],
         "outputs": [{"name": comment(v["name"]), "unit": comment(v["unit"])} for v in io.outputs],
@@ -177,6 +181,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
         "layers": layers,
         "ops": _op_list(prog),
         "metadata": dict(sorted(prog.metadata.items())),
+        "provenance": prov,
         "tanh": {"method": "expm1 Taylor series + doubling, branch-free",
                  "max_abs_err": kernels.TANH[prec.name].max_err},
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
@@ -311,12 +316,12 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     check_output_dir(Path(out_dir))  # before any work
     path = Path(onnx_path)
     model = load_model(path)
-    onnx_sha = hashlib.sha256(path.read_bytes()).hexdigest()
     prog = passes.optimise(build_program(model))
     try:
         io = metadata.read_io_info(prog.metadata, prog.n_in, prog.n_out)
     except MetadataError as exc:
         raise CodegenError(str(exc)) from None
-    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, onnx_sha, _narrowing(model, precision))
+    prov = provenance.model_provenance(path)
+    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, prov, _narrowing(model, precision))
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -1,9 +1,10 @@
 """Atomic file output: write to a temp file beside the target, then rename, so a reader never sees
-half a file and a failure leaves nothing behind."""
+half a file and a failure leaves nothing behind. And the one file hash (sha256) of every provenance record."""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -46,3 +47,12 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 def write_json(path: str | Path, obj: Any) -> None:
     """`obj` as indented JSON with sorted keys and a final newline (the format of every `--json` result)."""
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """The hex sha256 of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()

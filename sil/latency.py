@@ -98,7 +98,7 @@ def time_c_cffi(c_ctrl, inputs: np.ndarray) -> np.ndarray:
 
 def time_onnxruntime(onnx_ctrl, inputs: np.ndarray) -> np.ndarray:
     sess, name, out = onnx_ctrl.session, onnx_ctrl.input_name, [onnx_ctrl.output_name]
-    feeds = [{name: inputs[i:i + 1].astype(np.float32)} for i in range(len(inputs))]
+    feeds = [{name: inputs[i:i + 1].astype(onnx_ctrl.in_dtype)} for i in range(len(inputs))]
     run = sess.run
     return _timed_loop(lambda f: run(out, f), feeds, len(feeds))
 

@@ -9,7 +9,6 @@ Files are written atomically (temp file, then rename) and loaded with `weights_o
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,7 @@ import torch
 
 from rpod.config import Scenario
 from rpod.errors import RpodError
-from rpod.fileio import atomic_output
+from rpod.fileio import atomic_output, sha256_file
 
 FORMAT = "rpod-policy"
 FORMAT_VERSION = 1
@@ -58,14 +57,6 @@ def policy_payload(actor_state: dict, normalizer_state: dict, action_limit: Any,
 def atomic_save(obj: Any, path: str | Path) -> None:
     with atomic_output(path) as tmp:
         torch.save(obj, tmp)
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_file(path: str | Path) -> dict:
@@ -146,7 +137,7 @@ def load_policy(path: str | Path, scenario: Scenario | None = None) -> PolicyBun
         scenario_table=sc.get("table", {}),
         meta=dict(obj["meta"]),
         path=str(path),
-        sha256=file_sha256(path),
+        sha256=sha256_file(path),
     )
 
 
