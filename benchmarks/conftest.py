@@ -68,9 +68,30 @@ def record(name: str, benchmark, machine: dict, **extra) -> None:
     """Remember a benchmark's stats (ns) for the summary and tag it with the machine."""
     s = benchmark.stats.stats
     RESULTS[name] = {"median": s.median * 1e9, "min": s.min * 1e9, "mean": s.mean * 1e9, "max": s.max * 1e9,
-                     "rounds": s.rounds, **extra}
+                     "q1": s.q1 * 1e9, "q3": s.q3 * 1e9, "rounds": s.rounds, **extra}
     benchmark.extra_info["machine"] = machine
     benchmark.extra_info.update(extra)
+
+
+def spread(r: dict) -> str:
+    """The spread beside a median: interquartile range (pytest-benchmark rounds) or p99 (per-call timing)."""
+    if "q1" in r:
+        return f"[IQR {r['q1'] / 1e3:.2f}-{r['q3'] / 1e3:.2f} us]"
+    if "p99" in r:
+        return f"[p99 {r['p99'] / 1e3:.2f} us]"
+    return ""
+
+
+def target_verdict(median_ns: float, target_ns: float, load: float | None, cores: int | None) -> str:
+    """The median against its target, with the machine load it was measured under: on a loaded shared host
+    the median rises with the load, so a miss there says little about the code."""
+    busy = load is not None and cores and load >= 0.5 * cores
+    load_txt = "load unknown" if load is None else f"load {load:.2f} on {cores} cores"
+    if median_ns <= target_ns:
+        return f"target <= {target_ns / 1e3:g} us: met ({load_txt})"
+    return (f"target <= {target_ns / 1e3:g} us: not met this run, {median_ns / 1e3:.2f} us at {load_txt}"
+            + ("; the machine is busy: re-run when it is idle (the README's figures are idle medians)" if busy
+               else ""))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
@@ -81,15 +102,17 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     m = bench_machine()
     tr = terminalreporter
     tr.section("rpod latency summary (median per call)")
+    load = m["load_avg_1min"]
     tr.write_line(f"machine: {m['cpu']}, {m['cores']} cores, {m['platform']}, {m['compiler']}, "
-                  f"load {m['load_avg_1min']}")
+                  f"load {load if load is None else round(load, 2)} (1-min average)")
     nat = RESULTS.get("c_native", {}).get("median")
     for name, r in RESULTS.items():
         ratio = f"{r['median'] / nat:7.1f}x C native" if nat and "per_state" not in r else ""
-        target = TARGETS_NS.get(name)
-        tgt = f"  target <= {target / 1e3:.0f} us: {'met' if r['median'] <= target else 'NOT met'}" if target else ""
         per = f"  ({r['per_state']:.0f} ns per state)" if "per_state" in r else ""
-        tr.write_line(f"  {name:<22} {r['median'] / 1e3:10.2f} us  {ratio}{per}{tgt}")
+        tr.write_line(f"  {name:<22} {r['median'] / 1e3:10.2f} us  {spread(r)}  {ratio}{per}")
+        target = TARGETS_NS.get(name)
+        if target:
+            tr.write_line(f"  {'':<22} {target_verdict(r['median'], target, load, m['cores'])}")
     tr.write_line("  paper's controller: ~1 ms per call; budget 1 ms")
     out = REPO_ROOT / "build" / "bench_summary.json"
     try:

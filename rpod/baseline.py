@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from rpod.config import ConfigError, Scenario
+from rpod.config import ConfigError, Scenario, refuse_unknown_keys
 from rpod.lqr import lqr_reference
 from rpod.plant import saturate
 from rpod.rotations import attitude_error, cross, quat_rotate, quat_rotate_inv, quat_to_matrix
+
+
+BASELINE_KEYS = ("att_bandwidth_rad_s", "att_damping", "max_slew_rate_deg_s", "port_steer_limit_m")
 
 
 class BaselineController:
@@ -30,6 +33,7 @@ class BaselineController:
     def __init__(self, scenario: Scenario) -> None:
         self.sc = scenario
         cfg = scenario.baseline
+        refuse_unknown_keys(cfg, BASELINE_KEYS, "baseline.")
         try:
             wn = float(cfg["att_bandwidth_rad_s"])
             zeta = float(cfg["att_damping"])

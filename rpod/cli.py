@@ -18,23 +18,51 @@ from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, REPO_ROOT
 
 
 # ---------------------------------------------------------------------------- core
+MC_DEFAULT_RUNS = 100  # runs drawn from the testing or training range when --runs is not given
+
+
+def _mc_runs(range_name: str, runs: int | None) -> tuple[int, str | None]:
+    """The number of runs `rpod mc` flies on a range, and a note when the range decides it.
+
+    edge: the 128 edge cases (fewer with --runs N: the first N; more is refused); nominal: one run, the
+    case is deterministic (--runs N repeats it); test / train: --runs, default MC_DEFAULT_RUNS."""
+    from rpod.errors import InputError
+    from rpod.initial import EDGE_CASES
+
+    if runs is not None and runs <= 0:
+        raise InputError(f"--runs must be positive, got {runs}")
+    if range_name == "edge":
+        if runs is not None and runs > EDGE_CASES:
+            raise InputError(f"--range edge has {EDGE_CASES} cases: --runs {runs} is more (omit --runs to fly all)")
+        if runs is not None and runs < EDGE_CASES:
+            return runs, f"flying the first {runs} of the {EDGE_CASES} edge cases (omit --runs to fly all)"
+        return EDGE_CASES, None
+    if range_name == "nominal":
+        if runs is None:
+            return 1, "the nominal case is deterministic: 1 run (--runs N repeats it N times)"
+        return runs, (f"the nominal case is deterministic: the {runs} runs are the same flight" if runs > 1
+                      else None)
+    return (MC_DEFAULT_RUNS if runs is None else runs), None
+
+
 def cmd_mc(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from rpod.config import load_scenario
     from rpod.errors import InputError
-    from rpod.initial import initial_states
+    from rpod.initial import EDGE_CASES, initial_states
     from rpod.montecarlo import format_table, save_npz, simulate, summarize
     from rpod.paper import MONTE_CARLO
     from rpod.sil.controllers import make_controller
 
     sc = load_scenario(args.config)
-    if args.runs <= 0:
-        raise InputError(f"--runs must be positive, got {args.runs}")
+    runs, note = _mc_runs(args.range, args.runs)
     if args.max_time <= 0:
         raise InputError(f"--max-time must be positive, got {args.max_time}")
     ctrl = make_controller(args.controller, sc, args.policy, args.onnx, args.c_dir)
-    x0 = initial_states(sc, args.range, args.runs, args.seed)
+    x0 = initial_states(sc, args.range, runs, args.seed)
+    if note and not args.quiet:
+        print(f"note: {note}", file=sys.stderr)
     res = simulate(ctrl, x0, sc, args.max_time, progress=not args.quiet and sys.stderr.isatty(),
                    desc=f"mc {args.controller} {args.range}")
     summary = summarize(res, sc)
@@ -42,9 +70,11 @@ def cmd_mc(args: argparse.Namespace) -> dict:
                     "max_time_s": args.max_time, "scenario": sc.name, "scenario_hash": sc.hash})
     if args.save:
         save_npz(args.save, res, x0=x0, seed=np.int64(args.seed))
+    what = (f"{runs} of the {EDGE_CASES} edge cases" if args.range == "edge" and runs < EDGE_CASES
+            else f"{runs} run{'s' if runs != 1 else ''}")
     print(format_table(summary, MONTE_CARLO if args.range == "test" else None,
                        title=f"Monte Carlo: {args.controller} controller, {args.range} range, "
-                             f"{args.runs} runs, seed {args.seed}"))
+                             f"{what}, seed {args.seed}"))
     return summary
 
 
@@ -80,11 +110,14 @@ def cmd_optimal(args: argparse.Namespace) -> dict:
 def cmd_train(args: argparse.Namespace) -> dict:
     from rpod.train.run import run_training
 
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     s = run_training(args.config, args.out, resume=args.resume, total_steps=args.total_steps, seed=args.seed,
-                     progress=not args.quiet)
+                     progress=not args.quiet, log=say)
     b = s["best"]
-    print(f"trained {s['env_steps']:,} env steps in {s['wall_time_s']:.0f} s; best policy: "
-          f"{b['docks']}/128 edge-case docks at update {b['update']} -> {s['policy']}")
+    whole = (f" (the target {s['target_steps']:,} rounded down to whole batches of {s['batch_size']:,})"
+             if s["env_steps"] != s["target_steps"] else "")
+    print(f"trained {s['env_steps']:,} env steps{whole} in {s['wall_time_s']:.0f} s, seed {s['seed']}; best "
+          f"policy: {b['docks']}/128 edge-case docks at update {b['update']} -> {s['policy']}")
     return s
 
 
@@ -92,8 +125,10 @@ def cmd_ship(args: argparse.Namespace) -> dict:
     from rpod.train.model_card import ship_summary, write_model_card
 
     info = write_model_card(args.run, args.out, config=args.config_used,
-                            progress=not args.quiet and sys.stderr.isatty())
+                            progress=not args.quiet and sys.stderr.isatty(), force=args.force)
     print(ship_summary(info))
+    for w in info["warnings"]:
+        print(f"rpod ship: warning: {w}", file=sys.stderr)
     return info
 
 
@@ -180,17 +215,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario + [train] TOML (default: %(default)s)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, TensorBoard, curves)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
-    p.add_argument("--total-steps", type=int, help="env steps to train to (default: [train] total_steps)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--total-steps", type=int,
+                   help="env steps to train to, in whole batches of num_envs x rollout_steps (default: [train] "
+                        "total_steps; with --resume: the run's own target)")
+    p.add_argument("--seed", type=int, help="seed of a new run (default: 0); a resumed run keeps its own")
     _add_common(p)
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=cmd_train, outputs={"out": "dir"}, inputs=("config",))
 
     p = sub.add_parser("ship", help="copy a run's best policy to models/ with curves and a model card")
     p.add_argument("run", help="training run folder (holds policy.pt, history.json)")
-    p.add_argument("--out", default=str(REPO_ROOT / "models" / "apollo"))
+    p.add_argument("--out", default=str(REPO_ROOT / "models" / "apollo"),
+                   help="model folder to write (default: %(default)s, the shipped policy)")
+    p.add_argument("--force", action="store_true", help="replace a policy that --out already holds")
     p.add_argument("--config-used", default="configs/apollo.toml", help="config named in the card's command")
     _add_common(p)
-    p.set_defaults(func=cmd_ship)
+    p.set_defaults(func=cmd_ship, outputs={"out": "dir"}, inputs=("run",))
 
     p = sub.add_parser("mc", help="closed-loop Monte Carlo of a controller")
     p.add_argument("--controller", choices=("baseline", "torch", "onnx", "c"), default="baseline")
@@ -198,19 +237,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--onnx", help="ONNX file for --controller onnx")
     p.add_argument("--c-dir", help="generated C directory for --controller c")
     p.add_argument("--range", choices=("nominal", "test", "train", "edge"), default="test")
-    p.add_argument("--runs", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--runs", type=int, help=f"runs (default: {MC_DEFAULT_RUNS} for test and train, all 128 "
+                                            "for edge, 1 for nominal)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the test / train draw (default: %(default)s)")
     p.add_argument("--max-time", type=float, default=250.0, help="seconds per run (default: %(default)s)")
     p.add_argument("--save", metavar="RUNS.npz", help="save states, actions, lengths and verdicts")
     p.add_argument("--config", default=str(DEFAULT_CONFIG))
     _add_common(p)
-    p.set_defaults(func=cmd_mc)
+    p.set_defaults(func=cmd_mc, outputs={"save": "file"}, inputs=("policy", "onnx", "config"))
 
     p = sub.add_parser("export", help="policy file -> verified ONNX model (scaling inside the graph)")
     p.add_argument("--policy", default=str(DEFAULT_POLICY))
     p.add_argument("--out", required=True, help="ONNX file to write")
     _add_common(p)
-    p.set_defaults(func=cmd_export)
+    p.set_defaults(func=cmd_export, outputs={"out": "file"}, inputs=("policy",))
 
     p = sub.add_parser("codegen", help="ONNX MLP -> dependency-free C99 controller directory")
     p.add_argument("onnx", help="ONNX model (feed-forward MLP)")
@@ -218,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
     p.add_argument("--precision", choices=("float", "double"), default="float")
     _add_common(p)
-    p.set_defaults(func=cmd_codegen)
+    p.set_defaults(func=cmd_codegen, outputs={"out": "dir"}, inputs=("onnx",))
 
     p = sub.add_parser("sil", help="software in the loop: generated C vs Torch vs ONNX Runtime, closed loop, latency")
     p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (the Torch reference)")
@@ -230,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
     p.add_argument("--out", help="write report.md, sil.json and the figures here")
     _add_common(p)
-    p.set_defaults(func=cmd_sil)
+    p.set_defaults(func=cmd_sil, outputs={"out": "dir"}, inputs=("policy", "onnx"))
 
     p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
@@ -240,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2026)
     _add_common(p)
-    p.set_defaults(func=cmd_pipeline)
+    p.set_defaults(func=cmd_pipeline, outputs={"out": "dir"}, inputs=("policy",))
 
     p = sub.add_parser("report", help="the paper's results section regenerated: tables beside the paper's, figures")
     p.add_argument("--policy", default=str(DEFAULT_POLICY))
@@ -250,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimal-dir", default="build/optimal",
                    help="folder with `rpod optimal --json` results reward.json / effort.json (default: %(default)s)")
     _add_common(p)
-    p.set_defaults(func=cmd_report)
+    p.set_defaults(func=cmd_report, outputs={"out": "dir"}, inputs=("policy",))
 
     p = sub.add_parser("optimal", help="fixed-final-time optimal control on the nominal case (the paper's "
                                        "GPOPS-II comparison), by single shooting with SLSQP")
@@ -262,16 +302,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save", metavar="TRAJ.npz", help="save states and actions")
     p.add_argument("--config", default=str(DEFAULT_CONFIG))
     _add_common(p)
-    p.set_defaults(func=cmd_optimal)
+    p.set_defaults(func=cmd_optimal, outputs={"save": "file"}, inputs=("config",))
     return ap
 
 
 # ---------------------------------------------------------------------------- main
+def check_arguments(args: argparse.Namespace) -> None:
+    """What every command checks before it starts work: each output path (`--json` and the command's
+    declared `outputs`) can be written as the kind it is (rpod.fileio.check_output_path) and is none of the
+    command's input files; `--seed` is a non-negative integer."""
+    from rpod.errors import InputError
+    from rpod.fileio import check_output_path
+
+    seed = getattr(args, "seed", None)
+    if seed is not None and seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, got {seed}")
+    inputs = tuple(getattr(args, d) for d in getattr(args, "inputs", ()) if getattr(args, d, None))
+    outputs = {**getattr(args, "outputs", {}), "json": "file"}
+    for dest, kind in outputs.items():
+        path = getattr(args, dest, None)
+        if path is not None:
+            check_output_path(path, kind, "--" + dest.replace("_", "-"), inputs)
+
+
 def main(argv: list[str] | None = None) -> int:
     from rpod.errors import RpodError
 
     args = build_parser().parse_args(argv)
     try:
+        check_arguments(args)
         result = args.func(args)
     except RpodError as exc:
         print(f"rpod {args.command}: error: {exc}", file=sys.stderr)
@@ -283,7 +342,9 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         return 0
     except KeyboardInterrupt:
-        print(f"rpod {args.command}: interrupted", file=sys.stderr)
+        hint = (f"; continue with `rpod train --config {args.config} --out {args.out} --resume`"
+                if args.command == "train" else "")
+        print(f"rpod {args.command}: interrupted{hint}", file=sys.stderr)
         return 130
     if args.json:
         from rpod.fileio import write_json

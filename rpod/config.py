@@ -35,26 +35,57 @@ def _ro(a: Any) -> np.ndarray:
     return arr
 
 
+def refuse_unknown_keys(table: dict, known: Any, prefix: str = "") -> None:
+    """Raise ConfigError for the first key of `table` not in `known`, naming the known keys: a typo such as
+    `mas_kg` is an error, never a silently ignored value. `prefix` is the table's dotted name ("chaser.")."""
+    for key in table:
+        if key not in known:
+            where = f"[{prefix.rstrip('.')}]" if prefix else "the top level"
+            raise ConfigError(f"unknown key '{prefix}{key}' (known in {where}: {', '.join(sorted(known))})")
+
+
 class _Reader:
-    """Typed access to a nested TOML table that reports the full dotted key on error."""
+    """Typed access to a nested TOML table that reports the full dotted key on error.
+
+    It remembers every key read; `refuse_unread()` then refuses any other key of the table or of the
+    tables read through `sub`, so each table's known keys are exactly the ones its reader asks for."""
 
     def __init__(self, table: dict, prefix: str = "") -> None:
         self.table = table
         self.prefix = prefix
+        self.read: set[str] = set()
+        self.children: list[_Reader] = []
 
     def _key(self, key: str) -> str:
         return f"{self.prefix}{key}"
 
     def sub(self, key: str) -> "_Reader":
+        self.read.add(key)
         val = self.table.get(key)
         if not isinstance(val, dict):
             raise ConfigError(f"missing table [{self._key(key)}]")
-        return _Reader(val, f"{self._key(key)}.")
+        child = _Reader(val, f"{self._key(key)}.")
+        self.children.append(child)
+        return child
+
+    def table_or_empty(self, key: str) -> dict:
+        """An optional table kept raw (its own consumer checks its keys); {} when absent."""
+        self.read.add(key)
+        val = self.table.get(key, {})
+        if not isinstance(val, dict):
+            raise ConfigError(f"'{self._key(key)}' must be a table [{self._key(key)}]")
+        return val
 
     def raw(self, key: str) -> Any:
+        self.read.add(key)
         if key not in self.table:
             raise ConfigError(f"missing key '{self._key(key)}'")
         return self.table[key]
+
+    def refuse_unread(self) -> None:
+        refuse_unknown_keys(self.table, self.read, self.prefix)
+        for child in self.children:
+            child.refuse_unread()
 
     def num(self, key: str, *, positive: bool = False, nonneg: bool = False) -> float:
         val = self.raw(key)
@@ -263,12 +294,10 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
         if not g < 1:
             raise ConfigError(f"'reward.{key}' must be in (0, 1), got {g}")
 
-    baseline = table.get("baseline", {})
-    train = table.get("train", {})
-    if not isinstance(baseline, dict) or not isinstance(train, dict):
-        raise ConfigError("[baseline] and [train] must be tables")
+    baseline = top.table_or_empty("baseline")  # keys checked by rpod.baseline
+    train = top.table_or_empty("train")  # keys checked by rpod.train.config
 
-    return Scenario(
+    scenario = Scenario(
         name=name,
         path=str(path),
         hash=_hash_table(table),
@@ -313,6 +342,8 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
         train=train,
         table=table,
     )
+    top.refuse_unread()
+    return scenario
 
 
 def load_scenario(path: str | Path) -> Scenario:

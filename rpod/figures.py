@@ -24,7 +24,7 @@ from rpod.rotations import euler321  # noqa: E402
 
 AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
 PANELS = (("r_p", "port position r_p (m)"), ("v_p", "port velocity v_p (m/s)"),
-          ("euler", "attitude 3-2-1 [phi, theta, psi] (deg)"), ("rate", "body rates (deg/s)"),
+          ("euler", "attitude 3-2-1 [phi, theta, psi] (deg, wrapped to (-180, 180])"), ("rate", "body rates (deg/s)"),
           ("F", "force command F (N)"), ("L", "torque command L (N m)"))
 
 
@@ -36,15 +36,25 @@ def save_figure(fig, path: Path) -> str:
     return Path(path).name
 
 
+def wrap_deg(a: np.ndarray) -> np.ndarray:
+    """Angles in degrees wrapped to (-180, 180] (the docking gate's convention: -60 deg of roll reads -60)."""
+    return 180.0 - np.mod(180.0 - np.asarray(a, dtype=np.float64), 360.0)
+
+
+def break_wraps(y: np.ndarray, jump: float = 180.0) -> tuple[np.ndarray, np.ndarray]:
+    """Index positions and values with a NaN inserted wherever a wrapped angle jumps by more than `jump`
+    between samples, so a line crossing +/-180 deg is drawn as two pieces, not a vertical stroke."""
+    cut = np.flatnonzero(np.abs(np.diff(y)) > jump) + 1
+    return np.insert(np.arange(y.size, dtype=np.float64), cut, np.nan), np.insert(y, cut, np.nan)
+
+
 def trajectory_series(states: np.ndarray, actions: np.ndarray, length: int, sc: Scenario) -> dict:
     """One run's panels: port position/velocity relative to the LM port (I frame), Euler angles (deg),
     body rates (deg/s) and the commands F (N), L (N m), with their time axes t (states) and ta (commands)."""
     x = states[: length + 1]
     r_p, v_p = port_state(x, sc)
     phi, theta, psi = euler321(x[:, 6:10])
-    eul = np.stack([phi, theta, psi], -1)
-    eul = np.rad2deg(np.unwrap(np.deg2rad(eul), axis=0))
-    eul -= 360.0 * np.round(eul[-1:] / 360.0)  # continuous in time, final value in [-180, 180]
+    eul = wrap_deg(np.rad2deg(np.stack([phi, theta, psi], -1)))
     return {"t": np.arange(length + 1) * sc.dt, "ta": np.arange(length) * sc.dt, "r_p": r_p, "v_p": v_p,
             "euler": eul, "rate": np.rad2deg(x[:, 10:13]), "F": actions[:length, 0:3], "L": actions[:length, 3:6]}
 
@@ -63,7 +73,11 @@ def plot_trajectories(flights: Sequence[tuple[str, MCResult, str]], sc: Scenario
             for ax, (key, _) in zip(axes.flat, PANELS):
                 t = s["ta"] if key in ("F", "L") else s["t"]
                 for k in range(3):
-                    ax.plot(t, s[key][:, k], ls, color=AXIS_COLORS[k], lw=1.4 if k_flight == 0 else 1.1, alpha=0.8)
+                    tk, yk = t, s[key][:, k]
+                    if key == "euler":
+                        pos, yk = break_wraps(yk)
+                        tk = np.interp(pos, np.arange(t.size), t)  # NaN where the line breaks
+                    ax.plot(tk, yk, ls, color=AXIS_COLORS[k], lw=1.4 if k_flight == 0 else 1.1, alpha=0.8)
     for ax, (_, panel_title) in zip(axes.flat, PANELS):
         ax.set_title(panel_title, fontsize=10)
         ax.grid(alpha=0.3)

@@ -16,6 +16,7 @@ from rpod.plant import normalize_quat
 from rpod.rotations import quat_from_euler321
 
 RANGES = ("nominal", "test", "train", "edge")
+EDGE_CASES = 2 ** 7  # min/max of r_x, v_x, v_y, v_z, w_x, w_y, w_z
 
 
 def _assemble(sc: Scenario, r: np.ndarray, v: np.ndarray, euler_deg: np.ndarray, omega_deg_s: np.ndarray) -> np.ndarray:
@@ -45,7 +46,7 @@ def edge_cases(sc: Scenario) -> np.ndarray:
     (the paper's per-update selection test); the other components stay nominal."""
     h = sc.ranges["test"]
     rows = []
-    for s in itertools.product((-1.0, 1.0), repeat=7):
+    for s in itertools.product((-1.0, 1.0), repeat=7):  # EDGE_CASES rows
         r = sc.nominal_r + np.array([s[0] * h.r_m, 0.0, 0.0])
         v = sc.nominal_v + np.array(s[1:4]) * h.v_m_s
         w = sc.nominal_omega_deg_s + np.array(s[4:7]) * h.omega_deg_s

@@ -23,10 +23,12 @@ import torch
 
 from rpod.errors import InputError
 from rpod.paths import DEFAULT_POLICY
+from rpod.plant import ACTION_NAMES, STATE_NAMES
 from rpod.sil.cbuild import FLIGHT_FLAGS, BuiltModule, build
 from rpod.train.policy import TorchPolicyController
 
-__all__ = ["TorchPolicyController", "TorchController", "OnnxController", "CController", "make_controller"]
+__all__ = ["TorchPolicyController", "TorchController", "OnnxController", "CController", "make_controller",
+           "require_state_io"]
 
 
 def _as_batch(x: np.ndarray, n_in: int) -> tuple[np.ndarray, bool]:
@@ -71,6 +73,8 @@ class OnnxController:
         self.input_name = inp[0].name
         self.output_name = self.session.get_outputs()[0].name
         self.n_in = int(inp[0].shape[-1])
+        shape_out = self.session.get_outputs()[0].shape
+        self.n_out = int(shape_out[-1]) if shape_out and isinstance(shape_out[-1], int) else None
         self.path = p
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -119,6 +123,14 @@ class CController:
         return self.info.status_names.get(int(code), str(int(code)))
 
 
+def require_state_io(n_in: int, n_out: int | None, what: str) -> None:
+    """Refuse a model that does not map the scenario's state (13 numbers) to its commands (6)."""
+    if n_in != len(STATE_NAMES) or (n_out is not None and n_out != len(ACTION_NAMES)):
+        raise InputError(f"{what}: the model takes {n_in} inputs and gives {n_out if n_out is not None else '?'} "
+                         f"outputs; a controller of this scenario maps the {len(STATE_NAMES)}-number state to "
+                         f"{len(ACTION_NAMES)} commands")
+
+
 def make_controller(kind: str, scenario: Any, policy: str | os.PathLike | None = None,
                     onnx: str | os.PathLike | None = None, c_dir: str | os.PathLike | None = None) -> Callable:
     """The controller named `kind` ("baseline", "torch", "onnx" or "c"): states (n, 13) -> [F, L] (n, 6) in
@@ -132,9 +144,13 @@ def make_controller(kind: str, scenario: Any, policy: str | os.PathLike | None =
     if kind == "onnx":
         if not onnx:
             raise InputError("--controller onnx needs --onnx FILE")
-        return OnnxController(onnx)
+        ctrl = OnnxController(onnx)
+        require_state_io(ctrl.n_in, ctrl.n_out, str(onnx))
+        return ctrl
     if kind == "c":
         if not c_dir:
             raise InputError("--controller c needs --c-dir DIR (a directory written by `rpod codegen`)")
-        return CController(c_dir)
+        c = CController(c_dir)
+        require_state_io(c.n_in, c.n_out, str(c_dir))
+        return c
     raise InputError(f"unknown controller '{kind}'")

@@ -14,10 +14,11 @@ from typing import Callable
 from rpod.errors import InputError
 from rpod.export.codegen import generate
 from rpod.export.onnx_export import export_policy
-from rpod.fileio import write_json
+from rpod.fileio import check_output_path, output_dir, write_json
 from rpod.paths import DEFAULT_POLICY
 from rpod.sil.cbuild import build, strict_compile
 from rpod.sil.run import run_sil
+from rpod.train.checkpoint import load_policy
 
 
 def run_pipeline(policy: str | os.PathLike, out_root: str | os.PathLike, runs: int = 200, samples: int = 10000,
@@ -33,8 +34,15 @@ def run_pipeline(policy: str | os.PathLike, out_root: str | os.PathLike, runs: i
         hint = ("the shipped policy is not there yet: train one (`make train`) and ship it as "
                 "models/apollo/policy.pt, or pass --policy FILE") if policy == DEFAULT_POLICY else "no such file"
         raise InputError(f"{policy}: {hint}")
+    load_policy(policy)  # a bad policy file is refused here, before any folder is made
     out = Path(out_root) / "apollo"
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_path(out, "dir", "--out")
+    with output_dir(out):
+        return _run_stages(policy, out, runs, samples, latency_calls, seed, say)
+
+
+def _run_stages(policy: Path, out: Path, runs: int, samples: int, latency_calls: int, seed: int,
+                say: Callable[[str], None]) -> tuple[dict, dict]:
     onnx_path, c_dir = out / "policy.onnx", out / "c"
     stages: dict[str, dict] = {}
     t_all = time.perf_counter()

@@ -41,27 +41,29 @@ def plot_trajectories(runs, sc: Scenario, path: Path, n_show: int = 4) -> str:
 
 
 def plot_latency(samples: dict, latency: dict, budget_ns: float, path: Path) -> str:
+    """Histogram and tail of the per-call latency; axes, lines and legend all in microseconds."""
+    us = {name: np.asarray(v, float) / 1e3 for name, v in samples.items()}  # ns -> us
+    budget_us = budget_ns / 1e3
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
-    allv = np.concatenate([np.asarray(v, float) for v in samples.values()])
-    lo = max(1.0, np.percentile(allv, 0.01) / 2)
-    hi = max(budget_ns * 2, allv.max() * 1.5)
+    allv = np.concatenate(list(us.values()))
+    lo = max(1e-3, np.percentile(allv, 0.01) / 2)
+    hi = max(budget_us * 2, allv.max() * 1.5)
     bins = np.logspace(np.log10(lo), np.log10(hi), 160)
-    for name, v in samples.items():
-        v = np.asarray(v, float)
+    for name, v in us.items():
         ax1.hist(v, bins=bins, histtype="step", lw=1.4, color=LATENCY_COLORS[name],
-                 label=f"{LATENCY_LABELS[name]} (median {v.size and np.median(v) / 1e3:.2f} us)")
+                 label=f"{LATENCY_LABELS[name]} (median {np.median(v) if v.size else 0:.2f} µs)")
         xs = np.sort(v)
         ccdf = 1.0 - np.arange(xs.size) / xs.size  # fraction of calls taking at least xs
         ax2.step(xs, ccdf, where="post", color=LATENCY_COLORS[name], label=LATENCY_LABELS[name])
     nat = latency.get("c_native")
     if nat:
         for ax in (ax1, ax2):
-            ax.axvline(nat["median"], color=LATENCY_COLORS["c_native"], ls=":", lw=1.4,
-                       label=f"C native median {nat['median'] / 1e3:.2f} us, p99 {nat['p99'] / 1e3:.2f} us")
+            ax.axvline(nat["median"] / 1e3, color=LATENCY_COLORS["c_native"], ls=":", lw=1.4,
+                       label=f"C native median {nat['median'] / 1e3:.2f} µs, p99 {nat['p99'] / 1e3:.2f} µs")
     for ax in (ax1, ax2):
-        ax.axvline(budget_ns, color="k", ls="--", lw=1.2, label="budget 1 ms")
+        ax.axvline(budget_us, color="k", ls="--", lw=1.2, label=f"budget {budget_us:,.0f} µs")
         ax.set_xscale("log")
-        ax.set_xlabel("time per call (ns)")
+        ax.set_xlabel("time per call (µs)")
         ax.grid(alpha=0.3, which="both")
     ax1.set_yscale("log")
     ax1.set_ylabel("calls")

@@ -25,7 +25,7 @@ import numpy as np
 
 from rpod.errors import InputError
 from rpod.fileio import write_json
-from rpod.sil.controllers import CController, OnnxController, TorchController
+from rpod.sil.controllers import CController, OnnxController, TorchController, require_state_io
 from rpod.sil.equivalence import closed_loop, open_loop, open_loop_states
 from rpod.sil.latency import BUDGET_NS, bench_machine, measure
 
@@ -51,6 +51,7 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
     torch_ctrl = TorchController(policy)
     sc = torch_ctrl.sc
     c_ctrl = CController(c_dir)
+    require_state_io(c_ctrl.n_in, c_ctrl.n_out, str(c_dir))
     timings["build_s"] = time.perf_counter() - t0
     say(f"C controller {c_ctrl.info.prefix} ({c_ctrl.info.precision}) "
         f"{'from the cache' if c_ctrl.built.cached else 'compiled'}: {c_ctrl.built.path}")
@@ -66,6 +67,7 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
             timings["export_s"] = time.perf_counter() - t
             say(f"exported {policy} to a temporary ONNX model")
         onnx_ctrl = OnnxController(onnx_path)
+        require_state_io(onnx_ctrl.n_in, onnx_ctrl.n_out, str(onnx_path))
 
         # tolerances from the actuator limits: the scenario's, cross-checked with the manifest's
         limits = np.asarray(sc.action_limit, dtype=np.float64)

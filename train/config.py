@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
-from rpod.config import ConfigError
+from rpod.config import ConfigError, refuse_unknown_keys
 
 
 @dataclass(frozen=True)
@@ -58,9 +58,8 @@ def train_config_from_table(table: dict, **overrides: object) -> TrainConfig:
     merged = dict(table)
     merged.update({k: v for k, v in overrides.items() if v is not None})
     kwargs: dict = {}
+    refuse_unknown_keys(merged, known, "train.")
     for key, val in merged.items():
-        if key not in known:
-            raise ConfigError(f"unknown key 'train.{key}' (known: {', '.join(sorted(known))})")
         default = known[key].default
         if isinstance(default, tuple):
             if not isinstance(val, (list, tuple)) or not val or not all(isinstance(v, int) and v > 0 for v in val):

@@ -11,6 +11,37 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 SCORES_PNG, KL_PNG = "learning_scores.png", "learning_kl.png"
+# one colour per curve of learning_scores.png (the total in black, the edge-case docks dotted on the right axis)
+SCORE_CURVES = (("score", "total score", "black"), ("score_lqr", "LQR reference", "tab:blue"),
+                ("score_attitude", "attitude", "tab:orange"), ("score_control", "control", "tab:green"),
+                ("score_dock", "docking bonus", "tab:red"), ("score_collision", "collision", "tab:purple"))
+EDGE_COLOR = "tab:cyan"
+
+
+def scores_figure(history: list[dict]):
+    """The learning_scores figure: mean score per batch and its terms (log-like axis), edge-case docks."""
+    rows = [h for h in history if "score" in h]
+    ep = [h["episodes"] for h in rows]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for key, label, color in SCORE_CURVES:
+        ax.plot(ep, [h[key] for h in rows], label=label, color=color, lw=1.5 if key == "score" else 1)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("mean score per batch (sum of rewards)")
+    ax.set_yscale("symlog", linthresh=100)
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    edge = [(h["episodes"], h["edge_docks"]) for h in history if "edge_docks" in h]
+    if edge:
+        ax2.plot([e[0] for e in edge], [e[1] for e in edge], color=EDGE_COLOR, ls=":", lw=1.2,
+                 label="edge-case docks (right axis)")
+        ax2.set_ylabel("edge-case docks (of 128)")
+        ax2.set_ylim(0, 130)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower right")
+    ax.set_title("Mean score per training batch, with its reward terms")
+    fig.tight_layout()
+    return fig
 
 
 def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
@@ -20,30 +51,9 @@ def plot_training(history: list[dict], out_dir: str | Path) -> list[Path]:
     rows = [h for h in history if "score" in h]
     if not rows:
         return []
-    ep = [h["episodes"] for h in rows]
     paths = []
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.plot(ep, [h["score"] for h in rows], label="total score", color="k", lw=1.5)
-    for key, label in (("score_lqr", "LQR reference"), ("score_attitude", "attitude"),
-                       ("score_control", "control"), ("score_dock", "docking bonus"),
-                       ("score_collision", "collision")):
-        ax.plot(ep, [h[key] for h in rows], label=label, lw=1)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("mean score per batch (sum of rewards)")
-    ax.set_yscale("symlog", linthresh=100)
-    ax.grid(alpha=0.3)
-    ax2 = ax.twinx()
-    edge = [(h["episodes"], h["edge_docks"]) for h in history if "edge_docks" in h]
-    if edge:
-        ax2.plot([e[0] for e in edge], [e[1] for e in edge], color="0.35", ls=":", lw=1.2, label="edge-case docks (right axis)")
-        ax2.set_ylabel("edge-case docks (of 128)")
-        ax2.set_ylim(0, 130)
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower right")
-    ax.set_title("Mean score per training batch, with its reward terms")
-    fig.tight_layout()
+    fig = scores_figure(history)
     p = out / SCORES_PNG
     fig.savefig(p, dpi=120)
     plt.close(fig)

@@ -12,7 +12,8 @@ import shutil
 from pathlib import Path
 
 from rpod.evaluation import EVALUATIONS, evaluate_policy
-from rpod.fileio import write_text_atomic
+from rpod.errors import InputError
+from rpod.fileio import atomic_output, output_dir, write_text_atomic
 from rpod.montecarlo import format_table
 from rpod.paper import MONTE_CARLO, TRAINING
 from rpod.train.checkpoint import load_policy
@@ -34,22 +35,27 @@ def _curve_row(history: list[dict], best_update: int) -> dict:
 
 
 def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "configs/apollo.toml",
-                     progress: bool = False) -> dict:
+                     progress: bool = False, force: bool = False) -> dict:
+    """Evaluate the run's best policy, then write it, its curves, results.json and MODEL_CARD.md to out_dir.
+    A folder that already holds a policy is replaced only with `force`; the result's "warnings" say when the
+    policy does not dock every run of a range."""
     run = Path(run_dir)
     out = Path(out_dir)
     src = run / "policy.pt"
+    if out.exists() and run.exists() and out.resolve() == run.resolve():
+        raise InputError(f"--out {out} is the run folder itself: ship into another folder")
+    if (out / "policy.pt").exists() and not force:
+        raise InputError(f"--out {out} already holds a policy ({out / 'policy.pt'}): pass --force to replace it, "
+                         f"or choose another --out")
     bundle = load_policy(src)
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(src, out / "policy.pt")
-    copy_learning_curves(run, out)
     history = json.loads((run / "history.json").read_text()) if (run / "history.json").exists() else []
     final = history[-1] if history else {}
     meta = bundle.meta
-    results = evaluate(out / "policy.pt", progress=progress)
+    results = evaluate(src, progress=progress)  # the same file, before anything is written
     train_cfg = meta.get("train_config", {})
     info = {
         "policy": str(out / "policy.pt"),
-        "sha256": load_policy(out / "policy.pt").sha256,
+        "sha256": bundle.sha256,
         "scenario": bundle.scenario_name,
         "scenario_hash": bundle.scenario_hash,
         "command": f"rpod train --config {config} --out {run_dir} --seed {meta.get('seed')}",
@@ -67,9 +73,24 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
         "train_config": train_cfg,
         "results": results,
     }
-    write_text_atomic(out / "results.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
-    write_text_atomic(out / "MODEL_CARD.md", render_card(info))
+    info["warnings"] = dock_warnings(results)
+    with output_dir(out):
+        with atomic_output(out / "policy.pt") as tmp:
+            shutil.copyfile(src, tmp)
+        copy_learning_curves(run, out)
+        write_text_atomic(out / "results.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
+        write_text_atomic(out / "MODEL_CARD.md", render_card(info))
     return info
+
+
+def dock_warnings(results: dict) -> list[str]:
+    """One line per range where the policy does not dock every run (what `rpod ship` warns about)."""
+    out = []
+    for name, e in results.items():
+        p = e["policy"]
+        if p["docked"] < p["runs"]:
+            out.append(f"the policy docks only {p['docked']}/{p['runs']} runs of the {name} range")
+    return out
 
 
 def _ratio(a: float, b: float) -> str:

@@ -8,6 +8,7 @@ Monte Carlo trajectories (port position, velocity, attitude, rates, commands).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import matplotlib
@@ -18,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from rpod.evaluation import evaluate_policy  # noqa: E402
 from rpod.figures import plot_trajectories, save_figure  # noqa: E402
-from rpod.fileio import write_text_atomic  # noqa: E402
+from rpod.fileio import output_dir, write_text_atomic  # noqa: E402
 from rpod.lqr import lqr_reference, nominal_reference_trajectory  # noqa: E402
 from rpod.montecarlo import MCResult, format_table, summarize  # noqa: E402
 from rpod.paper import MONTE_CARLO, NOMINAL_COMPARISON  # noqa: E402
@@ -63,8 +64,29 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
     """Write report.md, report.json and the figures to out_dir. Results of `rpod optimal --json
     <optimal_dir>/{reward,effort}.json` join the nominal-case table when present."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ctrl = TorchPolicyController(policy)
+    ctrl = TorchPolicyController(policy)  # a bad policy is refused here, before any folder is made
+    with output_dir(out):
+        return _write_report(ctrl, policy, out, runs, seed, optimal_dir)
+
+
+def _model_card(policy: str | Path, sha256: str) -> tuple[Path | None, dict]:
+    """The model card beside `policy` and its results.json, if they describe this very file."""
+    card_dir = Path(policy).parent
+    res = card_dir / "results.json"
+    card = json.loads(res.read_text()) if res.exists() else {}
+    if card.get("sha256") != sha256:
+        return None, {}
+    md = card_dir / "MODEL_CARD.md"
+    return (md if md.exists() else None), card
+
+
+def _plain(values) -> str:
+    """A vector as plain numbers, [-4.729, 0, 0] (not numpy reprs)."""
+    return "[" + ", ".join(f"{float(v):.4g}" for v in values) + "]"
+
+
+def _write_report(ctrl: TorchPolicyController, policy: str | Path, out: Path, runs: int, seed: int,
+                  optimal_dir: str | Path | None) -> dict:
     sc = ctrl.sc
     ev = evaluate_policy(ctrl, sc, (("test", runs, seed), ("nominal", 1, 0)))
     test, nom = ev["test"].summary(sc), ev["nominal"]
@@ -77,10 +99,10 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
                                       f"{len(shown)} Monte Carlo trajectories of the policy (testing range)"),
         "nominal": out / plot_nominal(sc, n_pol, n_base, out / "nominal_vs_lqr.png"),
     }
-    card_dir = Path(policy).parent
-    for png in copy_learning_curves(card_dir, out):
-        figs[png.stem] = png
-    card = json.loads((card_dir / "results.json").read_text()) if (card_dir / "results.json").exists() else {}
+    card_md, card = _model_card(policy, ctrl.bundle.sha256)
+    if card:
+        for png in copy_learning_curves(Path(policy).parent, out):
+            figs[png.stem] = png
 
     nominal = {"rpod policy": _nominal_rows(sc, n_pol), "rpod baseline": _nominal_rows(sc, n_base),
                **{f"paper {k.replace('_', ' ')}": v for k, v in NOMINAL_COMPARISON.items()}}
@@ -96,9 +118,9 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
         "",
         "## LQR reference (nominal case)",
         "",
-        f"Per-axis discrete LQR on the double integrator (dt = {sc.dt} s), origin {list(lqr_reference(sc).origin)} m "
-        f"(docked CoM + {list(sc.lqr_origin_offset)} m). Gains [k_pos, k_vel]: x {k[0].round(5).tolist()}, "
-        f"y/z {k[1].round(5).tolist()}. Nominal reference reaches the docking point after "
+        f"Per-axis discrete LQR on the double integrator (dt = {sc.dt:g} s), origin {_plain(lqr_reference(sc).origin)} m "
+        f"(docked CoM + {_plain(sc.lqr_origin_offset)} m). Gains [k_pos, k_vel]: x {_plain(k[0])}, "
+        f"y/z {_plain(k[1])}. Nominal reference reaches the docking point after "
         f"**{ref['time_to_dock_s']:.1f} s** (paper: designed for 105 s) at v_x = {ref['v_x_at_dock_m_s']:.3f} m/s, "
         f"peak force {ref['peak_force_N']:.0f} N.",
         "",
@@ -108,10 +130,15 @@ def build_report(policy: str | Path, out_dir: str | Path, runs: int = 1000, seed
         "",
     ]
     if card:
+        card_ref = f"[{card_md}]({os.path.relpath(card_md.resolve(), out.resolve())})" if card_md else "its results.json"
         lines += [f"{card.get('run_env_steps', 0):,} env steps, {card.get('run_episodes', 0):,} episodes, "
                   f"{card.get('run_wall_time_s', 0):.0f} s on {card.get('machine', '?')} (the paper: 600,000 episodes "
-                  "on a cluster). Selected policy: see models/apollo/MODEL_CARD.md.", ""]
-    lines += ["![scores](learning_scores.png)", "", "![kl](learning_kl.png)", "",
+                  f"on a cluster). Selected policy: see {card_ref}.", ""]
+        lines += [f"![{Path(f).stem}]({Path(f).name})" for k_, f in figs.items() if k_.startswith("learning_")] + [""]
+    else:
+        lines += ["No model card describes this policy file (none beside it, or one of another file), so there "
+                  "are no learning curves here.", ""]
+    lines += [
               f"## Monte Carlo test ({runs} runs from the testing range, seed {seed})", "",
               format_table(s_pol, MONTE_CARLO, title="### rpod policy (paper's numbers beside)"), "",
               format_table(s_base, MONTE_CARLO, title="### rpod classical baseline, same runs"), "",

@@ -19,7 +19,8 @@ import torch
 from torch import nn
 
 from rpod.config import Scenario, scenario_from_table
-from rpod.train.checkpoint import PolicyBundle, build_actor, load_policy
+from rpod.plant import ACTION_NAMES, STATE_NAMES
+from rpod.train.checkpoint import CheckpointError, PolicyBundle, build_actor, load_policy
 
 
 class DeployedPolicy(nn.Module):
@@ -62,6 +63,11 @@ class TorchPolicyController:
 
     def __init__(self, path: str | Path, scenario: Scenario | None = None) -> None:
         self.model, self.bundle, self.sc = load_deployed(path, scenario)
+        n_in, n_out = len(self.bundle.obs_mean), len(self.bundle.action_limit)
+        if (n_in, n_out) != (len(STATE_NAMES), len(ACTION_NAMES)):
+            raise CheckpointError(f"{path}: the policy takes {n_in} inputs and gives {n_out} outputs; a controller "
+                                  f"of this scenario maps the {len(STATE_NAMES)}-number state to "
+                                  f"{len(ACTION_NAMES)} commands")
 
     @torch.no_grad()
     def __call__(self, x: np.ndarray) -> np.ndarray:

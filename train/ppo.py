@@ -148,6 +148,7 @@ class PPOTrainer:
         self.wall_time = 0.0
         self.best = {"docks": -1, "collided": 0, "score": -math.inf, "update": -1, "env_steps": 0}
         self.history: list[dict] = []
+        self.target_steps: int | None = None  # the env steps this run trains to (recorded for --resume)
 
     # ---------------------------------------------------------------- rollout
     @torch.no_grad()
@@ -285,6 +286,7 @@ class PPOTrainer:
             "clip": self.clip,
             "best": dict(self.best),
             "history": self.history,
+            "target_steps": self.target_steps,
         }
         atomic_save(payload, self.run_dir / "checkpoint.pt")
 
@@ -312,6 +314,8 @@ class PPOTrainer:
         self.history = list(ts["history"])
         meta = obj["meta"]
         self.env_steps, self.updates, self.wall_time = meta["env_steps"], meta["updates"], meta["wall_time_s"]
+        self.seed = meta.get("seed", self.seed)  # the run's seed, recorded again in the files it writes
+        self.target_steps = ts.get("target_steps")
 
     def write_history(self) -> None:
         write_text_atomic(self.run_dir / "history.json", json.dumps(self.history))
@@ -319,7 +323,10 @@ class PPOTrainer:
     # ---------------------------------------------------------------- main loop
     def train(self, total_steps: int, progress: bool = True, tensorboard: bool = True) -> dict:
         cfg = self.cfg
+        self.target_steps = int(total_steps)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if not (self.run_dir / "checkpoint.pt").exists():
+            self.save_checkpoint()  # at once: a run stopped before its first update can still be resumed
         writer = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
