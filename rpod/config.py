@@ -7,6 +7,7 @@ from here, so a copied and edited TOML file flies everything on a new scenario. 
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
 import math
@@ -79,7 +80,9 @@ class _Reader:
     def raw(self, key: str) -> Any:
         self.read.add(key)
         if key not in self.table:
-            raise ConfigError(f"missing key '{self._key(key)}'")
+            near = difflib.get_close_matches(key, [k for k in self.table if k not in self.read], n=1)
+            hint = f" (the table has '{self._key(near[0])}': a typo?)" if near else ""
+            raise ConfigError(f"missing key '{self._key(key)}'{hint}")
         return self.table[key]
 
     def refuse_unread(self) -> None:

@@ -54,7 +54,7 @@ def trajectory_series(states: np.ndarray, actions: np.ndarray, length: int, sc: 
     x = states[: length + 1]
     r_p, v_p = port_state(x, sc)
     phi, theta, psi = euler321(x[:, 6:10])
-    eul = wrap_deg(np.rad2deg(np.stack([phi, theta, psi], -1)))
+    eul = wrap_deg(np.stack([phi, theta, psi], -1))  # euler321 gives degrees
     return {"t": np.arange(length + 1) * sc.dt, "ta": np.arange(length) * sc.dt, "r_p": r_p, "v_p": v_p,
             "euler": eul, "rate": np.rad2deg(x[:, 10:13]), "F": actions[:length, 0:3], "L": actions[:length, 3:6]}
 

@@ -83,7 +83,8 @@ def check_output_path(path: str | Path, kind: str, option: str, inputs: tuple[st
         raise OutputPathError(f"{option} {p}: {target} is not writable")
     for src in inputs:
         if src is not None and p.exists() and Path(src).exists() and os.path.samefile(p, src):
-            raise OutputPathError(f"{option} {p}: is the input file itself; choose another output path")
+            raise OutputPathError(f"{option} {p}: is also an input of this command ({src}); choose another "
+                                  f"output path")
 
 
 @contextlib.contextmanager
