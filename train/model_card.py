@@ -93,6 +93,11 @@ def dock_warnings(results: dict) -> list[str]:
     return out
 
 
+def _num(v: float | None, spec: str) -> str:
+    """A number of the card, or "unknown" (a run stopped before its first history.json has no totals)."""
+    return "unknown" if v is None else format(v, spec)
+
+
 def _ratio(a: float, b: float) -> str:
     return f"{a / b:.2f}" if b else "-"
 
@@ -112,10 +117,10 @@ def render_card(info: dict) -> str:
         "",
         f"- Command: `{info['command']}` (the `[train]` table of the config; seed {info['seed']}).",
         f"- Selected policy (most of the 128 edge cases docked, then fewest collisions, then the higher score): update "
-        f"{info['selected_update']}, **{steps_sel:,} env steps**, {info['selected_wall_time_s']:.0f} s of training "
+        f"{info['selected_update']}, **{steps_sel:,} env steps**, {_num(info['selected_wall_time_s'], '.0f')} s of training "
         f"wall time; edge test at selection: {info['edge_test_at_selection']}.",
-        f"- Whole run: {info['run_env_steps']:,} env steps, {info['run_episodes']:,} episodes, "
-        f"{info['run_wall_time_s']:.0f} s wall time (the paper: {TRAINING['episodes']:,} episodes, "
+        f"- Whole run: {_num(info['run_env_steps'], ',')} env steps, {_num(info['run_episodes'], ',')} episodes, "
+        f"{_num(info['run_wall_time_s'], '.0f')} s wall time (the paper: {TRAINING['episodes']:,} episodes, "
         f"≈ {TRAINING['env_steps_approx'] / 1e6:.0f} M steps, on a cluster).",
         f"- Machine: {info['machine']}; torch {info['torch']}; commit {info['git_commit']}.",
         f"- Scenario `{info['scenario']}`, hash `{info['scenario_hash']}`; file sha256 `{info['sha256']}`.",

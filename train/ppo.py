@@ -327,6 +327,7 @@ class PPOTrainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if not (self.run_dir / "checkpoint.pt").exists():
             self.save_checkpoint()  # at once: a run stopped before its first update can still be resumed
+            self.write_history()
         writer = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
