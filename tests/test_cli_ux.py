@@ -194,6 +194,24 @@ def test_a_bad_policy_leaves_no_output_folder(tmp_path, command):
     assert not (tmp_path / "deep").exists()
 
 
+def test_a_failure_after_the_output_folder_is_made_removes_it(tmp_path, monkeypatch, capsys):
+    from rpod.cli import main
+    from rpod.errors import InputError
+    from rpod.train import paper_report
+
+    def fails(*a, **k):
+        raise InputError("simulated failure half-way")
+
+    monkeypatch.setattr(paper_report, "evaluate_policy", fails)
+    assert main(["report", "--runs", "2", "--out", str(tmp_path / "deep" / "r")]) == 1
+    assert "simulated failure half-way" in capsys.readouterr().err and not (tmp_path / "deep").exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "mine.txt").write_text("x")
+    assert main(["report", "--runs", "2", "--out", str(kept)]) == 1
+    assert [p.name for p in kept.iterdir()] == ["mine.txt"]  # a folder it did not make is left alone
+
+
 # ---------------------------------------------------------------------------------------------- Monte Carlo
 def test_mc_run_count_follows_the_range(tmp_path):
     r = rpod("mc", "--range", "edge", "--quiet", "--json", tmp_path / "e.json")
