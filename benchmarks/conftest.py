@@ -90,8 +90,8 @@ def target_verdict(median_ns: float, target_ns: float, load: float | None, cores
     if median_ns <= target_ns:
         return f"target <= {target_ns / 1e3:g} us: met ({load_txt})"
     return (f"target <= {target_ns / 1e3:g} us: not met this run, {median_ns / 1e3:.2f} us at {load_txt}"
-            + ("; the machine is busy: re-run when it is idle (the README's figures are idle medians)" if busy
-               else ""))
+            + ("; the machine is busy (load of half its cores or more): medians rise with the load, so compare "
+               "on an idle machine" if busy else ""))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
