@@ -21,10 +21,14 @@ import math
 
 import numpy as np
 
-from rpod.config import ConfigError, Scenario
+from rpod.config import ConfigError, Scenario, refuse_unknown_keys
 from rpod.lqr import LQRReference, dlqr_gain, lqr_reference
 from rpod.plant import saturate
 from rpod.rotations import attitude_error, cross, quat_rotate, quat_rotate_inv, quat_to_matrix
+
+
+BASELINE_KEYS = ("att_bandwidth_rad_s", "att_damping", "max_slew_rate_deg_s", "port_steer_limit_m",
+                 "cross_track_q_pos", "cross_track_q_vel")
 
 
 class BaselineController:
@@ -35,6 +39,7 @@ class BaselineController:
     def __init__(self, scenario: Scenario) -> None:
         self.sc = scenario
         cfg = scenario.baseline
+        refuse_unknown_keys(cfg, BASELINE_KEYS, "baseline.")
         try:
             wn = float(cfg["att_bandwidth_rad_s"])
             zeta = float(cfg["att_damping"])
