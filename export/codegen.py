@@ -34,7 +34,7 @@ import jinja2
 
 from rpod import __version__
 
-from . import kernels, metadata, passes
+from . import kernels, metadata, passes, qcodegen
 from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
 from .ir import CodegenError, Program, Ref
 from .metadata import IOInfo, MetadataError
@@ -90,7 +90,8 @@ def _index_macros(items: list[dict[str, str]], stem: str) -> list[tuple[str, int
     return [(f"{stem}_{s}", i) for i, s in enumerate(idents)]
 
 
-def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -> tuple[dict[str, bytes], dict[str, Any]]:
+def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
+            fixed: bool = False) -> tuple[dict[str, bytes], dict[str, Any]]:
     analysis = passes.analyse(prog, prec.pad)
     em = Emitter(prog, analysis, prec)
     em.emit()
@@ -131,6 +132,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
         "arrays": em.arrays, "decls": em.declarations(), "body": em.body,
         "out_buf": out_buf, "zero": prec.lit(0.0), "stack_bytes": em.stack_bytes(),
         "bench_lo": format_rows(bench_box["lo"], "    ", 4), "bench_hi": format_rows(bench_box["hi"], "    ", 4),
+        "kernels_header": "rpod_qmlp.h" if fixed else "rpod_mlp.h",
     }
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(_TEMPLATES)),
@@ -146,18 +148,24 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
         "bench_policy.h": env.get_template("bench_policy.h.j2").render(ctx).encode(),
         "Makefile": env.get_template("Makefile.j2").render(ctx).encode(),
     }
-    files["rpod_mlp.h"] = kernels.render().encode()
+    fixed_point = None
+    if fixed:  # --precision int16: the integer step function and kernels (export/qcodegen.py)
+        qfiles, fixed_point = qcodegen.render(prog, io, env, ctx)
+        files.update(qfiles)
+    else:
+        files["rpod_mlp.h"] = kernels.render().encode()
     for name in _RUNTIME_FILES:
         src = _C_RUNTIME / name
         if not src.is_file():
             raise CodegenError(f"c_runtime file missing: {src} (broken installation?)")
         files[name] = src.read_bytes()
 
-    manifest = {
+    precision = "int16" if fixed else prec.name
+    manifest: dict[str, Any] = {
         "generator": {"name": GENERATOR_NAME, "version": version},
         "onnx": {"sha256": onnx_sha, "opset": prog.opset, "producer": prog.producer,
                  "input": prog.input_name, "output": prog.output_name},
-        "options": {"prefix": prefix, "precision": prec.name},
+        "options": {"prefix": prefix, "precision": precision},
         "c_api": {
             "header": f"{prefix}.h", "step": f"int32_t {prefix}_step(const {prec.ctype} in[{P}_N_IN], {prec.ctype} out[{P}_N_OUT])",
             "n_in": prog.n_in, "n_out": prog.n_out,
@@ -174,6 +182,10 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str) -
                  "max_abs_err": kernels.TANH[prec.name].max_err},
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
+    if fixed_point is not None:
+        manifest["fixed_point"] = fixed_point
+        manifest["tanh"] = fixed_point["tanh"]
+        manifest["c_api"]["scratch_stack_bytes"] = fixed_point["scratch_stack_bytes"]
     files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
     return files, manifest
 
@@ -240,8 +252,8 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     "not an ONNX model: <path>: <reason>") and then leaves no output directory behind.
     """
     _check_prefix(prefix)
-    if precision not in PRECISIONS:
-        raise CodegenError(f"invalid precision {precision!r}: use 'float' or 'double'")
+    if precision not in PRECISIONS and precision != "int16":
+        raise CodegenError(f"invalid precision {precision!r}: use 'float', 'double' or 'int16'")
     path = Path(onnx_path)
     model = load_model(path)
     onnx_sha = hashlib.sha256(path.read_bytes()).hexdigest()
@@ -250,6 +262,7 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
         io = metadata.read_io_info(prog.metadata, prog.n_in, prog.n_out)
     except MetadataError as exc:
         raise CodegenError(str(exc)) from None
-    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, onnx_sha)
+    files, manifest = _render(prog, io, PRECISIONS.get(precision, PRECISIONS["float"]), prefix, onnx_sha,
+                              fixed=precision == "int16")
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -216,7 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("onnx", help="ONNX model (feed-forward MLP)")
     p.add_argument("--out", required=True, help="directory to write (replaced atomically)")
     p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
-    p.add_argument("--precision", choices=("float", "double"), default="float")
+    p.add_argument("--precision", choices=("float", "double", "int16"), default="float",
+                   help="float, double, or int16 fixed point (integer arithmetic only; needs rpod.envelope)")
     _add_common(p)
     p.set_defaults(func=cmd_codegen)
 

@@ -45,7 +45,7 @@ from rpod.errors import RpodError
 FLIGHT_FLAGS: tuple[str, ...] = ("-O2", "-std=c99", "-ffp-contract=off")
 DEFAULT_BUILD_ROOT = REPO_ROOT / "build" / "cffi"
 _FORBIDDEN_FLAGS = ("-ffast-math", "-Ofast", "-funsafe-math-optimizations")
-_CTYPES = {"float": "float", "double": "double"}
+_CTYPES = {"float": "float", "double": "double", "int16": "float"}  # int16: fixed point inside, float API
 _MAIN_RE = re.compile(r"^\s*int\s+main\s*\(", re.MULTILINE)
 
 
@@ -59,7 +59,7 @@ class CInfo:
 
     c_dir: Path
     prefix: str
-    precision: str          # "float" | "double"
+    precision: str          # "float" | "double" | "int16"
     n_in: int
     n_out: int
     header: Path
@@ -73,7 +73,7 @@ class CInfo:
 
     @property
     def np_dtype(self) -> str:
-        return "float32" if self.precision == "float" else "float64"
+        return "float64" if self.precision == "double" else "float32"
 
     @property
     def output_limits(self) -> list[float] | None:

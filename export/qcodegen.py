@@ -1,0 +1,160 @@
+"""The int16 (fixed-point) output of `rpod codegen --precision int16`: C text and manifest entries.
+
+export/quantize.py decides every integer (scales, codes, bounds); this module only prints them into
+templates/policy_q.c.j2 (the step function), policy_q.h.j2 (the API, the same as the float
+controller's) and rpod_qmlp.h.j2 (the integer kernels), and collects the manifest's fixed_point table.
+codegen.generate() calls render() and writes the files like every other output.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import jinja2
+import numpy as np
+
+from . import quantize as Q
+from .c_emit import comment, format_rows
+from .ir import CodegenError, Program
+from .metadata import IOInfo
+
+CERT_METHOD = ("interval bound propagation over the envelope (export/bounds.py) of values and errors: "
+               "weight, bias, input and requantisation roundings, exhaustively measured integer tanh error, "
+               "tanh' bounded per unit on its interval; float64 evaluation widened outward")
+
+
+def _array(ctype: str, name: str, values: list[str], note: str, per_line: int = 8) -> str:
+    lines = [f"/* {note} */", f"static const {ctype} {name}[{len(values)}] = {{"]
+    lines += format_rows(values, "    ", per_line)
+    lines.append("};")
+    return "\n".join(lines)
+
+
+def _i64(v: int) -> str:
+    return f"INT64_C({int(v)})"
+
+
+def _pairs(ql: Q.QLayer) -> list[str]:
+    """Weights in kernel order: block of 4 outputs, input pair, output -> {w(2p, o), w(2p + 1, o)}."""
+    out = []
+    for blk in range(ql.n_out_pad // Q.BLOCK):
+        for p in range(ql.n_in_pad // 2):
+            for k in range(Q.BLOCK):
+                o = blk * Q.BLOCK + k
+                out.append(f"{{{{{int(ql.wq[2 * p, o])}, {int(ql.wq[2 * p + 1, o])}}}}}")
+    return out
+
+
+def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, Any]) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """The int16 files (<prefix>.c, <prefix>.h, rpod_qmlp.h) and the manifest's fixed_point table.
+    ctx: the float generator's template context (names, status, metadata, ...), extended here."""
+    if io.envelope is None:
+        raise CodegenError("--precision int16 needs the validated input envelope (metadata rpod.envelope) "
+                           "to choose its scales")
+    net = Q.lower(prog)
+    lo, hi = np.array(io.envelope["lo"], dtype=np.float64), np.array(io.envelope["hi"], dtype=np.float64)
+    lo32, hi32 = lo.astype(np.float32).astype(np.float64), hi.astype(np.float32).astype(np.float64)
+    q, cert = Q.choose(net, lo32, hi32)
+    qi = q.inp
+    arrays = [
+        _array("int32_t", "k_env_lo", [str(int(v)) for v in q.env_lo_bits],
+               "Validated input envelope (metadata rpod.envelope), lower bounds as binary32 order keys "
+               "(rpod_q_order_key): outside it the action is still computed and WARN_ENVELOPE returned"),
+        _array("int32_t", "k_env_hi", [str(int(v)) for v in q.env_hi_bits], "... and upper bounds"),
+        _array("int8_t", "k_in_fx", [str(int(v)) for v in qi.fx],
+               "Input i as int32 Q(k_in_fx[i]): twice the envelope still converts without saturation", 13),
+    ]
+    flip = None
+    if qi.flip_wr is not None:
+        arrays.append(_array("int32_t", "k_flip_w", [str(int(v)) for v in qi.flip_wr],
+                             f"Hemisphere test weights ({comment(net.nodes.get('flip', ''))}) in "
+                             f"Q({qi.fr} - k_in_fx[i])", 4))
+        flip = {"fr": qi.fr, "neg": [int(i) for i in np.flatnonzero(qi.flip_neg)],
+                "note": f"Hemisphere flip ({comment(net.nodes.get('flip', ''))})"}
+    arrays += [
+        _array("int32_t", "k_in_a", [str(int(v)) for v in qi.A],
+               "Input affine map (normalisation) as integers: multiplier A ...", 4),
+        _array("int64_t", "k_in_c", [_i64(v) for v in qi.C], "... offset C ...", 2),
+        _array("uint8_t", "k_in_s", [f"{int(v)}u" for v in qi.S], "... and shift S", 13),
+        _array("int16_t", "k_in_lo", [str(int(v)) for v in qi.lo_code],
+               f"First-layer input clamp in Q{qi.fz} (the ONNX Clip, int16 saturation)", 8),
+        _array("int16_t", "k_in_hi", [str(int(v)) for v in qi.hi_code], "... upper bounds", 8),
+        _array("uint16_t", "k_tanh", [f"{int(v)}u" for v in Q.TANH_TABLE],
+               f"tanh(k / 64) in Q15, k = 0 .. {Q.TANH_SEGMENTS} (rounded to nearest)", 10),
+    ]
+    layer_ctx = []
+    src = "ha"
+    for j, (layer, ql) in enumerate(zip(net.layers, q.layers), start=1):
+        node = comment(net.nodes.get(f"layer{j}", ""))
+        arrays.append(_array(
+            "rpod_q_pair_t", f"k_l{j}_w", _pairs(ql),
+            f"Dense {j} weights, node \"{node}\": int16 codes w * 2^fw[o] (per output channel fw in "
+            f"{int(ql.fw.min())} .. {int(ql.fw.max())}), {ql.n_in} inputs (+{ql.n_in_pad - ql.n_in} zero) x "
+            f"{ql.n_out} outputs (+{ql.n_out_pad - ql.n_out} zero), in blocks of {Q.BLOCK} outputs x input pairs",
+            4))
+        arrays.append(_array("int32_t", f"k_l{j}_b", [str(int(v)) for v in ql.bq],
+                             f"Dense {j} bias, int32 in Q(fx_in {ql.fx_in} + fw[o]); proven max |accumulator| "
+                             f"{int(ql.acc_bound.max())} <= 2^31 - 1 for every input", 8))
+        what = "to the tanh input Q16" if ql.act == "tanh" else "to the output format"
+        arrays.append(_array("uint8_t", f"k_l{j}_sh", [f"{int(v)}u" for v in ql.shift],
+                             f"Dense {j} requantisation right shifts {what}", 16))
+        dst = "hb" if src == "ha" else "ha"
+        layer_ctx.append({"index": j, "node": node, "n_in": ql.n_in, "n_out": ql.n_out, "act": ql.act,
+                          "blocks": ql.n_out_pad // Q.BLOCK, "pairs": ql.n_in_pad // 2, "n_out_pad": ql.n_out_pad,
+                          "src": src, "dst": dst, "out_shift": Q.TANH_TABLE_FRAC - q.fh})
+        src = dst
+    last = q.layers[-1]
+    fo = last.out_frac[:last.n_out]
+    arrays += [
+        _array("int32_t", "k_out_lo", [str(int(v)) for v in q.out_lo_code],
+               "Output saturation (the ONNX Clip times the output scale) in Q(k_out_frac[j]), rounded inward", 6),
+        _array("int32_t", "k_out_hi", [str(int(v)) for v in q.out_hi_code], "... upper bounds", 6),
+        _array("uint8_t", "k_out_frac", [f"{int(v)}u" for v in fo], "Output j in Q(k_out_frac[j]) (|code| < 2^24: "
+                                                                    "exact in binary32)", 16),
+    ]
+    buf_pairs = max([(net.n_in + 1) // 2] + [ql.n_out_pad // 2 for ql in q.layers[:-1]])
+    acc_len = max(ql.n_out_pad for ql in q.layers)
+    stack = 4 * net.n_in * 2 + 2 * 4 * buf_pairs + 4 * acc_len
+    tanh_err = Q.tanh_q_error(q.fh)
+    c = dict(ctx)
+    c.update({
+        "arrays": arrays, "flip": flip, "fz": qi.fz, "layers": layer_ctx, "buf_pairs": buf_pairs, "acc_len": acc_len,
+        "stack_bytes": stack, "weight_bytes": q.weight_bytes,
+        "affine_note": f"Normalisation and clip ({comment(net.nodes.get('affine', ''))}, "
+                       f"{comment(net.nodes.get('clip', ''))})",
+        "formats_note": f"Inputs int32 Q(k_in_fx); first layer input int16 Q{qi.fz}; hidden activations int16 "
+                        f"Q{q.fh}; weights int16 Q(fw) per output channel; accumulators int32; tanh input Q16; "
+                        f"outputs Q(k_out_frac).",
+        "x_sat": Q.X_SAT, "tanh_sat": Q.TANH_SAT, "seg_bits": Q.TANH_SEG_BITS, "tanh_one": 1 << Q.TANH_TABLE_FRAC,
+    })
+    prefix = ctx["prefix"]
+    files = {
+        f"{prefix}.h": env.get_template("policy_q.h.j2").render(c).encode(),
+        f"{prefix}.c": env.get_template("policy_q.c.j2").render(c).encode(),
+        "rpod_qmlp.h": env.get_template("rpod_qmlp.h.j2").render(c).encode(),
+    }
+    limits = np.array(io.limits) if io.limits is not None else None
+    fixed = {
+        "scheme": "int16 activations and weights (power-of-two scales; per output channel for weights), int32 "
+                  "accumulators proven overflow-free for every input, integer tanh table, float I/O as bit patterns",
+        "formats": {"input_fx": [int(v) for v in qi.fx], "first_layer_input": int(qi.fz), "hidden": int(q.fh),
+                    "weights_fw": [[int(v) for v in ql.fw[:ql.n_out]] for ql in q.layers],
+                    "tanh_input": Q.Z_FRAC, "output_frac": [int(v) for v in fo]},
+        "accumulator_bound": [int(ql.acc_bound.max()) for ql in q.layers],
+        "weight_bytes": q.weight_bytes, "scratch_stack_bytes": stack,
+        "tanh": {"method": f"Q15 table at 2^-6 steps over [0, 8) + linear interpolation, odd, +-1 beyond 8; "
+                           f"output rounded to Q{q.fh}", "max_abs_err": tanh_err,
+                 "measured": "exhaustively over every Q16 input code (export/quantize.tanh_q_error)"},
+        "certified_bound": [float(v) for v in cert["bound"]],
+        "certified_bound_fraction_of_limit": None if limits is None else [float(v) for v in cert["bound"] / limits],
+        "certified_against": "the ONNX network in real arithmetic (float32 weights as exact reals)",
+        "certified_region": f"every binary32 input in the envelope whose hemisphere test |w . x| exceeds "
+                            f"flip_margin (at |w . x| <= flip_margin the integer code may take the other branch, "
+                            f"q -> -q, the same attitude)" if flip else "every binary32 input in the envelope",
+        "flip_margin": cert["flip_margin"],
+        "method": CERT_METHOD,
+        "layer_error_bounds": [float(np.max(L["err"])) for L in cert["layers"]],
+    }
+    json.dumps(fixed, allow_nan=False)
+    return files, fixed
