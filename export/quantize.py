@@ -23,7 +23,8 @@
    integer code may flip where the real network does not (q and -q are the same attitude).
 
 Rounding conventions (the C uses the same): round-half-away-from-zero for float -> fixed conversions,
-round-half-up `(t >> s) + ((t >> (s - 1)) & 1)` for requantisation, arithmetic right shifts.
+round half up for requantisation (the input stage `(t >> s) + ((t >> (s - 1)) & 1)`; dense layers
+carry the rounding constant 2^(s - 1) in their bias, so `acc >> s`), arithmetic right shifts.
 """
 
 from __future__ import annotations
@@ -254,17 +255,16 @@ TANH_TABLE = tanh_table()
 
 
 def tanh_q(z: np.ndarray, out_frac: int) -> np.ndarray:
-    """The integer tanh: Q16 int32 codes -> Q(out_frac) int16 codes (table + linear interpolation)."""
+    """The integer tanh: Q16 int32 codes -> Q(out_frac) int16 codes (Q15 table, linear interpolation and
+    rounding half up to Q(out_frac) in one step; 1.0 = 2^out_frac beyond |z| = 8, clamped to 32767)."""
     z = np.asarray(z, dtype=np.int64)
     az = np.abs(z)
     sat = az >= TANH_SAT
     k = np.where(sat, 0, az >> TANH_SEG_BITS)
     f = az & ((1 << TANH_SEG_BITS) - 1)
     t0, t1 = TANH_TABLE[k], TANH_TABLE[np.minimum(k + 1, TANH_SEGMENTS)]
-    y = np.where(sat, 1 << TANH_TABLE_FRAC, t0 + (((t1 - t0) * f + (1 << (TANH_SEG_BITS - 1))) >> TANH_SEG_BITS))
-    s = TANH_TABLE_FRAC - out_frac
-    if s > 0:
-        y = rshift_round(y, s)
+    s = TANH_SEG_BITS + TANH_TABLE_FRAC - out_frac  # interpolate and round to Q(out_frac) in one step
+    y = np.where(sat, 1 << out_frac, ((t0 << TANH_SEG_BITS) + (t1 - t0) * f + (1 << (s - 1))) >> s)
     y = np.minimum(y, INT16_MAX)
     return np.where(z < 0, -y, y)
 
@@ -301,8 +301,8 @@ class QLayer:
     fx_in: int
     fw: np.ndarray        # per output channel (padded)
     wq: np.ndarray        # int64 [n_in_pad, n_out_pad]
-    bq: np.ndarray        # int64 [n_out_pad]
-    shift: np.ndarray     # requantisation right shift per channel (>= 1)
+    bq: np.ndarray        # int64 [n_out_pad]: bias + the rounding constant 2^(shift - 1)
+    shift: np.ndarray     # requantisation right shift per channel (>= 1): acc >> shift rounds half up
     act: str
     out_frac: np.ndarray  # tanh: Q(fh) of the next layer (all equal); linear: fo per output
     acc_bound: np.ndarray  # proven max |accumulator| per channel, any input
@@ -400,7 +400,8 @@ def _quant_layer(layer: Layer, fx_in: int, xmax: np.ndarray, out_frac: int | Non
                 continue
             col = round_away(scaled)
             bqj = int(round_away(np.array([bj]))[0])
-            bound = abs(bqj) + int(np.abs(col) @ xm)
+            # + the rounding constant 2^(shift - 1) < 2^(fx_in + f) folded into the bias below
+            bound = abs(bqj) + int(np.abs(col) @ xm) + 2 ** max(fx_in + f - 1, 0)
             if bound <= ACC_MAX:
                 break
         else:
@@ -420,6 +421,7 @@ def _quant_layer(layer: Layer, fx_in: int, xmax: np.ndarray, out_frac: int | Non
             mag = float(out_abs[j]) if j < n_out else 1.0
             of = min(fx_in + f - 1, _floor_log2(OUT_MAX / mag) if mag > 0 else 30)
             sh = fx_in + f - of
+        bqj += 1 << (sh - 1)  # the requantisation's rounding constant: acc >> sh then rounds half up
         fw[j], wq[:, j], bq[j], shift[j], ofrac[j] = f, col, bqj, sh, of
         acc_bound[j] = abs(bqj) + int(np.abs(col) @ xm)
         assert acc_bound[j] <= ACC_MAX
@@ -511,9 +513,9 @@ def run(q: QNet, x: np.ndarray, with_layers: bool = False) -> tuple[np.ndarray, 
         acc = hp @ layer.wq + layer.bq
         assert np.abs(acc).max(initial=0) <= ACC_MAX
         if layer.act == "tanh":
-            h = tanh_q(rshift_round(acc, layer.shift), int(layer.out_frac[0]))
+            h = tanh_q(acc >> layer.shift, int(layer.out_frac[0]))
         else:
-            h = rshift_round(acc, layer.shift)[:, :layer.n_out]
+            h = (acc >> layer.shift)[:, :layer.n_out]
         trace.append(h)
     y = np.clip(h, q.out_lo_code, q.out_hi_code)
     out = to_float(y, q.layers[-1].out_frac[:q.layers[-1].n_out])
@@ -562,7 +564,8 @@ def certify(net: RealNet, q: QNet, env_lo: np.ndarray, env_hi: np.ndarray) -> di
         n_in, n_out = layer.w.shape
         fw = ql.fw[:n_out].astype(np.float64)
         dw = np.abs(ql.wq[:n_in, :n_out] * 2.0 ** (-fw) - layer.w)
-        db = np.abs(ql.bq[:n_out] * 2.0 ** (-fw - ql.fx_in) - layer.b)
+        bias = ql.bq[:n_out] - (1 << (ql.shift[:n_out] - 1))  # without the rounding constant
+        db = np.abs(bias * 2.0 ** (-fw - ql.fx_in) - layer.b)
         mx = np.maximum(np.abs(lo), np.abs(hi)) + e  # |integer input| (real units)
         ep = e @ np.abs(layer.w) + mx @ dw + db
         ep = ep * (1 + bounds.WIDEN_REL) + bounds.WIDEN_ABS
