@@ -49,10 +49,10 @@ def _pairs(ql: Q.QLayer) -> list[str]:
 def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, Any]) -> tuple[dict[str, bytes], dict[str, Any]]:
     """The int16 files (<prefix>.c, <prefix>.h, rpod_qmlp.h) and the manifest's fixed_point table.
     ctx: the float generator's template context (names, status, metadata, ...), extended here."""
+    net = Q.lower(prog)
     if io.envelope is None:
         raise CodegenError("--precision int16 needs the validated input envelope (metadata rpod.envelope) "
                            "to choose its scales")
-    net = Q.lower(prog)
     lo, hi = np.array(io.envelope["lo"], dtype=np.float64), np.array(io.envelope["hi"], dtype=np.float64)
     lo32, hi32 = lo.astype(np.float32).astype(np.float64), hi.astype(np.float32).astype(np.float64)
     q, cert = Q.choose(net, lo32, hi32)
