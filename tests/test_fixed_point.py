@@ -237,6 +237,7 @@ def test_manifest_and_files(model):
     import re
 
     text = (model["dir"] / "rpod_policy.c").read_text() + (model["dir"] / "rpod_qmlp.h").read_text()
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)  # code only
     assert "malloc" not in text and "double" not in text
     assert not re.findall(r"\bstatic\s+(?!const\b|inline\b)", text)  # no mutable static state
     assert not re.findall(r"\bfloat\s+\w+\s*[*/+-]=|\(float\)", text)  # no float arithmetic or casts
