@@ -63,7 +63,7 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
                "(rpod_q_order_key): outside it the action is still computed and WARN_ENVELOPE returned"),
         _array("int32_t", "k_env_hi", [str(int(v)) for v in q.env_hi_bits], "... and upper bounds"),
         _array("int8_t", "k_in_fx", [str(int(v)) for v in qi.fx],
-               "Input i as int32 Q(k_in_fx[i]): twice the envelope still converts without saturation", 13),
+               "Input i as int32 Q(k_in_fx[i]): twice the envelope (and up to the input clip) converts unsaturated", 13),
     ]
     flip = None
     if qi.flip_wr is not None:

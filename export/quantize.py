@@ -7,7 +7,8 @@
    layers, a linear output layer with an optional clip and a positive output scale folded in. Any other
    op sequence is refused with a CodegenError naming the node.
 2. `quantize(net, envelope)`: scales. Raw inputs become int32 Q(fx_i) codes (fx_i from the envelope, so
-   twice the envelope still converts without saturation); the first layer's input is int16 Q(fz) with fz
+   twice the envelope, and every input the network's input clip does not saturate, converts without
+   saturation); the first layer's input is int16 Q(fz) with fz
    from the interval bound of z over the envelope; hidden activations are int16 Q(fh); weights are int16
    with a power-of-two scale per output channel, the largest for which the 32-bit accumulator provably
    cannot overflow for ANY input codes (|bias| + sum |w_q| * max|x_code| <= 2^31 - 1, checked in exact
@@ -331,13 +332,24 @@ def _quant_input(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray) -> tuple[
     f = net.front
     n = net.n_in
     m = np.maximum(np.abs(env_lo), np.abs(env_hi))
-    fx = np.array([min(MAX_FRAC, _floor_log2(X_SAT / (2.0 * v))) if v > 0 else 30 for v in m], dtype=np.int64)
+    # the int32 codes cover twice the envelope, and every x the network's input clip has not yet saturated,
+    # so outside the envelope the integer input saturates only where the network's own clip does
+    cover = 2.0 * m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for bound in (f.clip_lo, f.clip_hi):
+            edge = np.abs((bound - f.c) / f.a) * 1.01
+            cover = np.where(np.isfinite(edge), np.maximum(cover, edge), cover)
+    fx = np.array([min(MAX_FRAC, _floor_log2(X_SAT / v)) if v > 0 else 30 for v in cover], dtype=np.int64)
     # first-layer input range over the envelope -> fz
     lo, hi = env_lo.copy(), env_hi.copy()
     if f.flip_s is not None:
         lo, hi = bounds.flip_hull(lo, hi, f.flip_s)
     zlo, zhi = bounds.clip(*bounds.scale_shift(lo, hi, f.a, f.c), f.clip_lo, f.clip_hi)
-    zmax = float(np.max(np.maximum(np.abs(zlo), np.abs(zhi))))
+    # cover the envelope's z range and, where the network clips its input, the whole clip range: outside
+    # the envelope the integer input then saturates where the network's clip does, not earlier
+    zreach = np.maximum(np.abs(zlo), np.abs(zhi))
+    clip_mag = np.maximum(np.abs(f.clip_lo), np.abs(f.clip_hi))
+    zmax = float(np.max(np.where(np.isfinite(clip_mag), np.maximum(zreach, clip_mag), zreach)))
     fz = min(15, _floor_log2(INT16_MAX / zmax)) if zmax > 0 else 15
     A = np.zeros(n, dtype=np.int64)
     C = np.zeros(n, dtype=np.int64)

@@ -82,9 +82,13 @@ def in_envelope(x: np.ndarray, envelope: dict, dtype=np.float32) -> np.ndarray:
 
 
 def open_loop(c_ctrl, torch_ctrl, onnx_ctrl, groups: dict[str, np.ndarray], limits: np.ndarray,
-              envelope: dict | None = None) -> dict:
+              envelope: dict | None = None, extra_tolerance: np.ndarray | None = None) -> dict:
+    """extra_tolerance: added to TOLERANCE_FRACTION * limits per output (a fixed-point controller's
+    certified error bound, manifest fixed_point.certified_bound)."""
     limits = np.asarray(limits, dtype=np.float64)
     tol = TOLERANCE_FRACTION * limits
+    if extra_tolerance is not None:
+        tol = tol + np.asarray(extra_tolerance, dtype=np.float64)
     x = np.concatenate(list(groups.values()))
     names = np.concatenate([[g] * len(v) for g, v in groups.items()])
     a_c, status = c_ctrl.run(x)

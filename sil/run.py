@@ -82,7 +82,9 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
 
         t = time.perf_counter()
         groups = open_loop_states(sc, torch_ctrl, samples, seed, c_ctrl.info.envelope)
-        ol = open_loop(c_ctrl, torch_ctrl, onnx_ctrl, groups, limits, c_ctrl.info.envelope)
+        fixed = c_ctrl.info.manifest.get("fixed_point")  # int16: the certified bound is the tolerance
+        ol = open_loop(c_ctrl, torch_ctrl, onnx_ctrl, groups, limits, c_ctrl.info.envelope,
+                       None if fixed is None else np.asarray(fixed["certified_bound"]))
         timings["open_loop_s"] = time.perf_counter() - t
         say(f"open loop: {ol['samples']} states, worst error {ol['worst_fraction_of_tolerance']:.3f} of tolerance")
 
@@ -149,6 +151,11 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
     return result
 
 
+def tol_text(r: dict) -> str:
+    """What the open-loop tolerance is: 1e-5 x limit, plus the certified bound for a fixed-point controller."""
+    return "1e-5 x limit + certified int16 bound" if r.get("precision") == "int16" else "1e-5 x limit"
+
+
 def summary_lines(r: dict) -> list[str]:
     """A short human summary of a run_sil result."""
     ol, cl, lat = r["open_loop"], r["closed_loop"], r["latency_ns"]
@@ -159,7 +166,7 @@ def summary_lines(r: dict) -> list[str]:
     ok = lambda b: "pass" if b else "FAIL"  # noqa: E731
     lines = [
         f"open loop   {ok(ol['pass'])}: {ol['samples']:,} states; max error C vs Torch {frac_t:.3f}, "
-        f"C vs ONNX Runtime {frac_o:.3f} of tolerance (1e-5 x limit); statuses {d.get('status_counts')}",
+        f"C vs ONNX Runtime {frac_o:.3f} of tolerance ({tol_text(r)}); statuses {d.get('status_counts')}",
         f"closed loop {ok(cl['pass'])}: {cl['runs']} runs, docked Torch {cl['docked_torch']} / C {cl['docked_c']}, "
         f"{cl['outcome_mismatches']} outcome mismatches, max state deviation {cl['max_state_dev']:.3g}",
         f"latency     {ok(r.get('latency_pass', True))}: median / p99 / max us per call (budget "

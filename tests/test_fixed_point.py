@@ -330,3 +330,18 @@ def test_shipped_policy_int16_docks_in_closed_loop(sc, tmp_path):
     x0 = np.concatenate([initial_states(sc, "test", 24, 2026), edge_cases(sc)[::16]])
     res = simulate(c, x0, sc, sc.test_episode_s)
     assert res.docked.all() and not res.collided.any()
+
+
+def test_outside_the_envelope_the_integer_input_saturates_only_where_the_network_clips(model, sc):
+    """States outside the envelope (sil.equivalence.outside_states) get WARN and an action as close to
+    the network's as inside: the int32 input codes and the Q(fz) first-layer format cover the input clip."""
+    from rpod.sil.equivalence import outside_states
+
+    env = model["manifest"]["envelope"]
+    x = outside_states(sc, env, 2000, np.random.default_rng(17)).astype(np.float32)
+    out, st = model["c"].run(x)
+    assert np.all(st == 1)
+    inside = _samples(model, 2000, 18)
+    e_in = np.abs(model["c"].run(inside)[0] - model["net"].forward(inside.astype(np.float64))).max(0)
+    e_out = np.abs(out - model["net"].forward(x.astype(np.float64))).max(0)
+    assert np.all(e_out <= 2e-3 * LIMITS) and np.all(e_out <= 10 * e_in)
