@@ -345,3 +345,29 @@ def test_outside_the_envelope_the_integer_input_saturates_only_where_the_network
     e_in = np.abs(model["c"].run(inside)[0] - model["net"].forward(inside.astype(np.float64))).max(0)
     e_out = np.abs(out - model["net"].forward(x.astype(np.float64))).max(0)
     assert np.all(e_out <= 2e-3 * LIMITS) and np.all(e_out <= 10 * e_in)
+
+
+def test_cortex_m3_replays_a_whole_closed_loop_docking_run_bit_for_bit(sc, tmp_path, require_tool):
+    """Processor-in-the-loop by replay: every state of a SIL docking run of the shipped policy's int16
+    controller, fed to the Cortex-M3 build in QEMU, gives the very action (bits) the SIL run applied, so
+    the closed loop on the target is the SIL closed loop (the plant is deterministic)."""
+    if not SHIPPED.exists():
+        pytest.skip("no shipped policy (models/apollo/policy.pt)")
+    require_tool("arm-none-eabi-gcc")
+    require_tool("qemu-system-arm")
+    import qemu_arm
+    from rpod.export.onnx_export import export_policy
+    from rpod.initial import initial_states
+    from rpod.montecarlo import simulate
+
+    export_policy(SHIPPED, tmp_path / "p.onnx", n_verify=256)
+    generate(tmp_path / "p.onnx", tmp_path / "c", precision="int16")
+    c = CController(tmp_path / "c")
+    res = simulate(c, initial_states(sc, "test", 1, 7), sc, sc.test_episode_s)
+    assert res.docked[0]
+    n = int(res.lengths[0])
+    states = res.states[0, :n].astype(np.float32)
+    got = qemu_arm.run(qemu_arm.build(tmp_path / "c", states, tmp_path / "m3", "cortex-m3"), "cortex-m3")
+    applied = res.actions[0, :n].astype(np.float32)
+    want = [" ".join(["0"] + [f"{u:08x}" for u in a.view(np.uint32)]) for a in applied]
+    assert len(got) == n > 50 and got == want
