@@ -9,6 +9,7 @@ codegen.generate() calls render() and writes the files like every other output.
 from __future__ import annotations
 
 import json
+import textwrap
 from typing import Any
 
 import jinja2
@@ -24,8 +25,16 @@ CERT_METHOD = ("interval bound propagation over the envelope (export/bounds.py) 
                "tanh' bounded per unit on its interval; float64 evaluation widened outward")
 
 
+def _block_comment(text: str, indent: str = "") -> list[str]:
+    """text as a C block comment wrapped at 100 columns."""
+    rows = textwrap.wrap(text, 100 - len(indent) - 3)
+    if len(rows) == 1:
+        return [f"{indent}/* {rows[0]} */"]
+    return [f"{indent}/* {rows[0]}"] + [f"{indent} * {r}" for r in rows[1:-1]] + [f"{indent} * {rows[-1]} */"]
+
+
 def _array(ctype: str, name: str, values: list[str], note: str, per_line: int = 8) -> str:
-    lines = [f"/* {note} */", f"static const {ctype} {name}[{len(values)}] = {{"]
+    lines = _block_comment(note) + [f"static const {ctype} {name}[{len(values)}] = {{"]
     lines += format_rows(values, "    ", per_line)
     lines.append("};")
     return "\n".join(lines)
@@ -123,9 +132,10 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
         "stack_bytes": stack, "weight_bytes": q.weight_bytes,
         "affine_note": f"Normalisation and clip ({comment(net.nodes.get('affine', ''))}, "
                        f"{comment(net.nodes.get('clip', ''))})",
-        "formats_note": f"Inputs int32 Q(k_in_fx); first layer input int16 Q{qi.fz}; hidden activations int16 "
-                        f"Q{q.fh}; weights int16 Q(fw) per output channel; accumulators int32; tanh input Q16; "
-                        f"outputs Q(k_out_frac).",
+        "formats_note": textwrap.wrap(
+            f"Formats: Q(f) means code = value * 2^f. Inputs int32 Q(k_in_fx); first layer input int16 "
+            f"Q{qi.fz}; hidden activations int16 Q{q.fh}; weights int16 Q(fw) per output channel; accumulators int32; "
+            f"tanh input Q16; outputs Q(k_out_frac).", 96),
         "x_sat": Q.X_SAT, "tanh_sat": Q.TANH_SAT, "seg_bits": Q.TANH_SEG_BITS, "tanh_one": 1 << Q.TANH_TABLE_FRAC,
     })
     prefix = ctx["prefix"]
@@ -149,9 +159,9 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
         "certified_bound": [float(v) for v in cert["bound"]],
         "certified_bound_fraction_of_limit": None if limits is None else [float(v) for v in cert["bound"] / limits],
         "certified_against": "the ONNX network in real arithmetic (float32 weights as exact reals)",
-        "certified_region": f"every binary32 input in the envelope whose hemisphere test |w . x| exceeds "
-                            f"flip_margin (at |w . x| <= flip_margin the integer code may take the other branch, "
-                            f"q -> -q, the same attitude)" if flip else "every binary32 input in the envelope",
+        "certified_region": "every binary32 input in the envelope whose hemisphere test |w . x| exceeds "
+                            "flip_margin (at |w . x| <= flip_margin the integer code may take the other branch, "
+                            "q -> -q, the same attitude)" if flip else "every binary32 input in the envelope",
         "flip_margin": cert["flip_margin"],
         "method": CERT_METHOD,
         "layer_error_bounds": [float(np.max(L["err"])) for L in cert["layers"]],
