@@ -115,7 +115,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
         [str(prog.n_in)] + [f"{l['out']} {l['activation']}" if l["activation"] != "linear" else str(l["out"]) for l in mlp]
     )
     ctx = {
-        "prefix": prefix, "P": P, "T": prec.ctype, "sfx": prec.sfx, "precision": prec.name,
+        "prefix": prefix, "P": P, "T": prec.ctype, "sfx": prec.sfx, "precision": "int16" if fixed else prec.name,
         "generator": GENERATOR_NAME, "version": version, "sha256": onnx_sha,
         "n_in": prog.n_in, "n_out": prog.n_out,
         "inputs": [{"name": comment(v["name"]), "unit": comment(v["unit"])} for v in io.inputs],
