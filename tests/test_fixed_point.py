@@ -317,19 +317,43 @@ def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_
 
 
 # ------------------------------------------------------------------------------------------ closed loop
-def test_shipped_policy_int16_docks_in_closed_loop(sc, tmp_path):
+@pytest.fixture(scope="module")
+def shipped_q16(tmp_path_factory):
+    """The shipped policy exported to ONNX and generated as int16 C: (onnx path, C directory)."""
     if not SHIPPED.exists():
         pytest.skip("no shipped policy (models/apollo/policy.pt)")
     from rpod.export.onnx_export import export_policy
+
+    root = tmp_path_factory.mktemp("shipped_q16")
+    export_policy(SHIPPED, root / "p.onnx", n_verify=256)
+    generate(root / "p.onnx", root / "c", precision="int16")
+    return root / "p.onnx", root / "c"
+
+
+def test_shipped_policy_int16_docks_in_closed_loop(sc, shipped_q16):
     from rpod.initial import edge_cases, initial_states
     from rpod.montecarlo import simulate
 
-    export_policy(SHIPPED, tmp_path / "p.onnx", n_verify=256)
-    generate(tmp_path / "p.onnx", tmp_path / "c", precision="int16")
-    c = CController(tmp_path / "c")
+    c = CController(shipped_q16[1])
     x0 = np.concatenate([initial_states(sc, "test", 24, 2026), edge_cases(sc)[::16]])
     res = simulate(c, x0, sc, sc.test_episode_s)
     assert res.docked.all() and not res.collided.any()
+
+
+def test_sil_takes_the_certified_bound_as_the_int16_tolerance(shipped_q16):
+    """rpod sil on an int16 directory: open-loop tolerance = 1e-5 x limit + the certified bound; it passes,
+    the measured error is a small part of it, and the float tolerance alone would fail."""
+    from rpod.export.metadata import TOLERANCE_FRACTION
+    from rpod.sil.run import run_sil
+
+    onnx_path, c_dir = shipped_q16
+    r = run_sil(SHIPPED, c_dir, onnx=onnx_path, runs=4, samples=400, latency_calls=200)
+    ol = r["open_loop"]
+    bound = np.array(json.loads((c_dir / "manifest.json").read_text())["fixed_point"]["certified_bound"])
+    assert np.allclose(ol["tolerance"], TOLERANCE_FRACTION * LIMITS + bound)
+    assert ol["pass"] and r["closed_loop"]["pass"]
+    err = np.array(ol["max_abs_err_c_vs_torch"])
+    assert np.all(err <= 0.01 * bound) and np.any(err > TOLERANCE_FRACTION * LIMITS)
 
 
 def test_outside_the_envelope_the_integer_input_saturates_only_where_the_network_clips(model, sc):
@@ -347,27 +371,23 @@ def test_outside_the_envelope_the_integer_input_saturates_only_where_the_network
     assert np.all(e_out <= 2e-3 * LIMITS) and np.all(e_out <= 10 * e_in)
 
 
-def test_cortex_m3_replays_a_whole_closed_loop_docking_run_bit_for_bit(sc, tmp_path, require_tool):
+def test_cortex_m3_replays_a_whole_closed_loop_docking_run_bit_for_bit(sc, shipped_q16, tmp_path, require_tool):
     """Processor-in-the-loop by replay: every state of a SIL docking run of the shipped policy's int16
     controller, fed to the Cortex-M3 build in QEMU, gives the very action (bits) the SIL run applied, so
     the closed loop on the target is the SIL closed loop (the plant is deterministic)."""
-    if not SHIPPED.exists():
-        pytest.skip("no shipped policy (models/apollo/policy.pt)")
     require_tool("arm-none-eabi-gcc")
     require_tool("qemu-system-arm")
     import qemu_arm
-    from rpod.export.onnx_export import export_policy
     from rpod.initial import initial_states
     from rpod.montecarlo import simulate
 
-    export_policy(SHIPPED, tmp_path / "p.onnx", n_verify=256)
-    generate(tmp_path / "p.onnx", tmp_path / "c", precision="int16")
-    c = CController(tmp_path / "c")
+    c_dir = shipped_q16[1]
+    c = CController(c_dir)
     res = simulate(c, initial_states(sc, "test", 1, 7), sc, sc.test_episode_s)
     assert res.docked[0]
     n = int(res.lengths[0])
     states = res.states[0, :n].astype(np.float32)
-    got = qemu_arm.run(qemu_arm.build(tmp_path / "c", states, tmp_path / "m3", "cortex-m3"), "cortex-m3")
+    got = qemu_arm.run(qemu_arm.build(c_dir, states, tmp_path / "m3", "cortex-m3"), "cortex-m3")
     applied = res.actions[0, :n].astype(np.float32)
     want = [" ".join(["0"] + [f"{u:08x}" for u in a.view(np.uint32)]) for a in applied]
     assert len(got) == n > 50 and got == want
