@@ -37,7 +37,7 @@ import jinja2
 
 from rpod import __version__
 
-from . import kernels, metadata, passes, provenance
+from . import kernels, metadata, passes, provenance, qcodegen
 from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
 from .ir import CodegenError, Program, Ref
 from .metadata import IOInfo, MetadataError
@@ -94,9 +94,10 @@ def _index_macros(items: list[dict[str, str]], stem: str) -> list[tuple[str, int
 
 
 def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, Any],
-            narrowed: dict[str, Any] | None) -> tuple[dict[str, bytes], dict[str, Any]]:
+            narrowed: dict[str, Any] | None, fixed: bool = False) -> tuple[dict[str, bytes], dict[str, Any]]:
     """All output files in memory and the manifest. `prov` is provenance.model_provenance() of the model
-    (its sha256 and that of every external-data file), `narrowed` the double -> float record or None."""
+    (its sha256 and that of every external-data file), `narrowed` the double -> float record or None,
+    `fixed` the int16 fixed-point step (export/qcodegen.py) instead of the float one."""
     onnx_sha = prov["model"]["sha256"]
     analysis = passes.analyse(prog, prec.pad)
     em = Emitter(prog, analysis, prec)
@@ -121,7 +122,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
         [str(prog.n_in)] + [f"{l['out']} {l['activation']}" if l["activation"] != "linear" else str(l["out"]) for l in mlp]
     )
     ctx = {
-        "prefix": prefix, "P": P, "T": prec.ctype, "sfx": prec.sfx, "precision": prec.name,
+        "prefix": prefix, "P": P, "T": prec.ctype, "sfx": prec.sfx, "precision": "int16" if fixed else prec.name,
         "generator": GENERATOR_NAME, "version": version, "sha256": onnx_sha,
         "external_data": [{"location": comment(e["location"]), "sha256": e["sha256"]} for e in prov["external_data"]],
         "n_in": prog.n_in, "n_out": prog.n_out,
@@ -140,6 +141,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
         "out_buf": out_buf, "zero": prec.lit(0.0), "stack_bytes": em.stack_bytes(),
         "bench_lo": format_rows(bench_box["lo"], "    ", 4), "bench_hi": format_rows(bench_box["hi"], "    ", 4),
         "narrowed": narrowed, "tanh_max_err": f"{kernels.TANH[prec.name].max_err:.1e}",
+        "kernels_header": "rpod_qmlp.h" if fixed else "rpod_mlp.h",
     }
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(_TEMPLATES)),
@@ -156,18 +158,24 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
         "Makefile": env.get_template("Makefile.j2").render(ctx).encode(),
         "README.md": env.get_template("README.md.j2").render(ctx).encode(),
     }
-    files["rpod_mlp.h"] = kernels.render().encode()
+    fixed_point = None
+    if fixed:  # --precision int16: the integer step function and kernels (export/qcodegen.py)
+        qfiles, fixed_point = qcodegen.render(prog, io, env, ctx)
+        files.update(qfiles)
+    else:
+        files["rpod_mlp.h"] = kernels.render().encode()
     for name in _RUNTIME_FILES:
         src = _C_RUNTIME / name
         if not src.is_file():
             raise CodegenError(f"c_runtime file missing: {src} (broken installation?)")
         files[name] = src.read_bytes()
 
-    manifest = {
+    precision = "int16" if fixed else prec.name
+    manifest: dict[str, Any] = {
         "generator": {"name": GENERATOR_NAME, "version": version},
         "onnx": {"sha256": onnx_sha, "opset": prog.opset, "producer": prog.producer,
                  "input": prog.input_name, "output": prog.output_name},
-        "options": {"prefix": prefix, "precision": prec.name},
+        "options": {"prefix": prefix, "precision": precision},
         "narrowed": narrowed,
         "c_api": {
             "header": f"{prefix}.h", "step": f"int32_t {prefix}_step(const {prec.ctype} in[{P}_N_IN], {prec.ctype} out[{P}_N_OUT])",
@@ -186,6 +194,10 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
                  "max_abs_err": kernels.TANH[prec.name].max_err},
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
+    if fixed_point is not None:
+        manifest["fixed_point"] = fixed_point
+        manifest["tanh"] = fixed_point["tanh"]
+        manifest["c_api"]["scratch_stack_bytes"] = fixed_point["scratch_stack_bytes"]
     files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
     return files, manifest
 
@@ -311,8 +323,8 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     "not an ONNX model: <path>: <reason>") and then leaves no output directory behind.
     """
     _check_prefix(prefix)
-    if precision not in PRECISIONS:
-        raise CodegenError(f"invalid precision {precision!r}: use 'float' or 'double'")
+    if precision not in PRECISIONS and precision != "int16":
+        raise CodegenError(f"invalid precision {precision!r}: use 'float', 'double' or 'int16'")
     check_output_dir(Path(out_dir))  # before any work
     path = Path(onnx_path)
     model = load_model(path)
@@ -322,6 +334,7 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     except MetadataError as exc:
         raise CodegenError(str(exc)) from None
     prov = provenance.model_provenance(path)
-    files, manifest = _render(prog, io, PRECISIONS[precision], prefix, prov, _narrowing(model, precision))
+    files, manifest = _render(prog, io, PRECISIONS.get(precision, PRECISIONS["float"]), prefix, prov,
+                              _narrowing(model, precision), fixed=precision == "int16")
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -332,7 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="directory to write; an earlier codegen output there is replaced (atomically) only if it "
                         "holds nothing but the files its manifest.json lists, unchanged; otherwise refused")
     p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
-    p.add_argument("--precision", choices=("float", "double"), default="float")
+    p.add_argument("--precision", choices=("float", "double", "int16"), default="float",
+                   help="float, double, or int16 fixed point (integer arithmetic only; needs rpod.envelope)")
     _add_common(p)
     p.set_defaults(func=cmd_codegen, outputs={"out": "dir"}, inputs=("onnx",))
 
