@@ -112,7 +112,7 @@ def test_a_folder_that_is_no_codegen_output_is_refused(onnx_file, tmp_path):
     a_file = tmp_path / "file"
     a_file.write_text("x")
     r = rpod("codegen", onnx_file, "--out", a_file)
-    assert r.returncode == 1 and "not a directory" in r.stderr and a_file.read_text() == "x"
+    assert r.returncode == 1 and "is a file, expected a directory" in r.stderr and a_file.read_text() == "x"
 
 
 def test_the_output_dir_is_checked_before_any_work(tmp_path):
