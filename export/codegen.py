@@ -233,8 +233,11 @@ def _check_prefix(prefix: str) -> None:
 
 
 def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], prefix: str = "rpod_policy",
-             precision: str = "float") -> dict[str, Any]:
+             precision: str = "float", rta_scenario: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Compile an ONNX MLP into a self-contained C99 directory; return the manifest.
+
+    With rta_scenario (a scenario TOML with [constraints] and [rta]), the run-time assurance layer
+    <prefix>_rta.{h,c} is added (export/rta_codegen.py).
 
     Raises CodegenError (with the op type and node for unsupported graphs, or
     "not an ONNX model: <path>: <reason>") and then leaves no output directory behind.
@@ -251,5 +254,9 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     except MetadataError as exc:
         raise CodegenError(str(exc)) from None
     files, manifest = _render(prog, io, PRECISIONS[precision], prefix, onnx_sha)
+    if rta_scenario is not None:  # the run-time assurance layer next to the policy (export/rta_codegen.py)
+        from .rta_codegen import add_rta
+
+        add_rta(files, manifest, rta_scenario, prefix, PRECISIONS[precision].ctype, GENERATOR_NAME)
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -111,8 +111,9 @@ def cmd_export(args: argparse.Namespace) -> dict:
 def cmd_codegen(args: argparse.Namespace) -> dict:
     from rpod.export.codegen import generate
 
-    manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision)
-    print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}), Makefile, manifest.json")
+    manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision, rta_scenario=args.rta)
+    rta = f", {args.prefix}_rta.h, {args.prefix}_rta.c (run-time assurance)" if args.rta else ""
+    print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}){rta}, Makefile, manifest.json")
     return manifest
 
 
@@ -217,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="directory to write (replaced atomically)")
     p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
     p.add_argument("--precision", choices=("float", "double"), default="float")
+    p.add_argument("--rta", metavar="SCENARIO.toml",
+                   help="add the run-time assurance layer (filter + backup, rpod.rta) for this scenario")
     _add_common(p)
     p.set_defaults(func=cmd_codegen)
 

@@ -24,7 +24,7 @@ from rpod.paths import DEFAULT_CONFIG, REPO_ROOT  # noqa: F401  (REPO_ROOT re-ex
 # Sections that describe how a controller is made or scored, not the plant it flies: they are not hashed, so
 # a policy file still loads when they change ([constraints] scores runs and shapes the training reward, the
 # way [train] shapes training).
-_NON_SCENARIO_SECTIONS = ("train", "baseline", "constraints")
+_NON_SCENARIO_SECTIONS = ("train", "baseline", "constraints", "rta")
 
 
 class ConfigError(RpodError):

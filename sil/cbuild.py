@@ -84,6 +84,11 @@ class CInfo:
     def envelope(self) -> dict | None:
         return self.manifest.get("envelope")
 
+    @property
+    def has_rta(self) -> bool:
+        """The directory holds the run-time assurance layer (`rpod codegen --rta`)."""
+        return isinstance(self.manifest.get("rta"), dict)
+
 
 @dataclass
 class BuiltModule:
@@ -210,14 +215,51 @@ def strict_compile(c_dir: str | os.PathLike) -> dict:
 def _cdef(info: CInfo) -> str:
     T = info.ctype
     P = info.prefix.upper()
-    return (f"#define {P}_N_IN ...\n#define {P}_N_OUT ...\n"
+    cdef = (f"#define {P}_N_IN ...\n#define {P}_N_OUT ...\n"
             f"int32_t {info.prefix}_step(const {T} in[{info.n_in}], {T} out[{info.n_out}]);\n"
             f"void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n);\n")
+    if info.has_rta:
+        cdef += (f"void rta_batch(int32_t *state, const {T} *in, {T} *out, int32_t *status, int32_t *info, size_t n);\n"
+                 f"void backup_batch(const {T} *in, {T} *out, size_t n);\n")
+    return cdef
 
 
 def _wrapper_source(info: CInfo) -> str:
     T = info.ctype
     P = info.prefix.upper()
+    pf = info.prefix
+    rta = "" if not info.has_rta else f"""
+#include "{pf}_rta.h"
+
+/* n independent RTA instances: state[2 i .. 2 i + 1] = (mode, clean_steps), info[6 i ..] = the info fields */
+static void rta_batch(int32_t *state, const {T} *in, {T} *out, int32_t *status, int32_t *info, size_t n)
+{{
+    size_t i;
+    for (i = 0u; i < n; ++i) {{
+        {pf}_rta_state st;
+        {pf}_rta_info inf;
+        st.mode = state[2u * i];
+        st.clean_steps = state[2u * i + 1u];
+        status[i] = {pf}_rta_step(&st, in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT, &inf);
+        state[2u * i] = st.mode;
+        state[2u * i + 1u] = st.clean_steps;
+        info[6u * i] = inf.mode;
+        info[6u * i + 1u] = inf.reason;
+        info[6u * i + 2u] = inf.active;
+        info[6u * i + 3u] = inf.predicted;
+        info[6u * i + 4u] = inf.policy_status;
+        info[6u * i + 5u] = inf.feasible;
+    }}
+}}
+
+static void backup_batch(const {T} *in, {T} *out, size_t n)
+{{
+    size_t i;
+    for (i = 0u; i < n; ++i) {{
+        {pf}_rta_backup(in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT);
+    }}
+}}
+"""
     return f"""
 /* rpod SIL harness wrapper (not flight code): batch loop over the flight entry point. */
 #include <stddef.h>
@@ -231,7 +273,7 @@ static void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n)
         status[i] = {info.prefix}_step(in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT);
     }}
 }}
-"""
+""" + rta
 
 
 def _run(cmd: list[str], what: str) -> None:
