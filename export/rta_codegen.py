@@ -20,7 +20,7 @@ import jinja2
 from rpod import __version__
 from rpod.baseline import BaselineController
 from rpod.config import load_scenario
-from rpod.rta import rta_constants
+from rpod.rta import MAX_DOUBLINGS, rta_constants
 
 _TEMPLATES = Path(__file__).resolve().parent / "templates"
 MAX_HALF_SPACES = 5  # 4 corridor + 1 plume (rpod.rta.filter_sets)
@@ -75,6 +75,7 @@ def render_rta(scenario_path: str | os.PathLike, prefix: str, ctype: str, genera
         "prefix": prefix, "P": prefix.upper(), "T": ctype, "generator": generator, "version": __version__,
         "scenario": sc.name, "scenario_hash": sc.hash,
         "hysteresis": c.hysteresis_steps, "sweeps": c.filter_sweeps, "max_hs": MAX_HALF_SPACES,
+        "max_doublings": MAX_DOUBLINGS, "handback": f"{c.handback_min_range:g}",
         "c": type("C", (), cdict),
         "l_max": _lits(tuple(float(v) for v in sc.torque_limit)),
         "gains": _lits([tuple(float(v) for v in row) for row in bl.ref.gains]),

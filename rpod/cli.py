@@ -138,6 +138,32 @@ def cmd_sil(args: argparse.Namespace) -> dict:
     return res
 
 
+def cmd_faults(args: argparse.Namespace) -> dict:
+    import tempfile
+    from pathlib import Path
+
+    from rpod.sil.faults import CASES, format_table, run_campaign, write_outputs
+
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    cases = tuple(args.cases.split(",")) if args.cases else CASES
+    with tempfile.TemporaryDirectory(prefix="rpod-faults-") as tmp:
+        onnx = args.onnx
+        if onnx is None:
+            from rpod.export.onnx_export import export_policy
+
+            onnx = str(Path(tmp) / "policy.onnx")
+            export_policy(args.policy, onnx)
+            say(f"exported {args.policy} to a temporary ONNX model")
+        res = run_campaign(onnx, args.config, args.runs, args.seed, Path(tmp) / "work", cases=cases,
+                           seu_variants=args.seu_variants, log=say)
+    files = write_outputs(res, args.out)
+    print(format_table(res))
+    print(f"wrote {files['table']}, {files['json']}, {files['figure']}")
+    res = {k: v for k, v in res.items() if k != "traces"}
+    res["files"] = files
+    return res
+
+
 def cmd_pipeline(args: argparse.Namespace) -> dict:
     from pathlib import Path
 
@@ -234,6 +260,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write report.md, sil.json and the figures here")
     _add_common(p)
     p.set_defaults(func=cmd_sil)
+
+    p = sub.add_parser("faults", help="fault-injection campaign: policy alone, policy + run-time assurance (generated "
+                                      "C), backup alone, on defective policies, bit flips, sensor/actuator faults")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
+    p.add_argument("--onnx", help="its ONNX model (default: exported from --policy to a temp file)")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario with [constraints] and [rta]")
+    p.add_argument("--runs", type=int, default=1000, help="runs of the testing range per case (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--cases", help="comma-separated subset of the cases (default: all)")
+    p.add_argument("--seu-variants", type=int, default=20, help="bit-flip variants compiled (default: %(default)s)")
+    p.add_argument("--out", default="build/faults", help="folder for faults.md, faults.json, faults_modes.png")
+    _add_common(p)
+    p.set_defaults(func=cmd_faults)
 
     p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")

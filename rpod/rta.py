@@ -26,15 +26,19 @@ a fixed number of sweeps (FILTER_SWEEPS), each set tightened by a small margin, 
 the untightened constraints: an unverified result is never applied, the RTA switches to the backup.
 Worst-case cost: FILTER_SWEEPS x (1 ball + 5 half-space + 1 box projections) (~40 flops and one sqrt each).
 
-Recoverable set R (where the backup is known to recover, rpod.rta_validate measures it): the state margins
-(speed, corridor, collision) are >= 0, every body rate is within recover_rate_deg_s, and while the port
-distance is in [fov min range, recover_range_m] the line-of-sight angle is within recover_fov_deg.
+Recoverable set R (where the backup is known to recover; tests/test_rta.py and `rpod faults` measure it by
+flying the backup from states of R): the speed and collision margins are >= 0, the corridor cone (extended
+beyond its range) holds out to recover_corridor_range_m, every body rate is within recover_rate_deg_s, and
+while the port distance d is in [fov min range, recover_range_m] the cosine of the line-of-sight angle is at
+least cos(recover_fov_deg) out to recover_fov_range_m, then a bound relaxed linearly to -1 at recover_range_m.
 The RTA predicts the next state under the command it would apply (translation exact, attitude to first
 order) and switches to the backup when that prediction leaves R.
 
 Switching: to the backup when the policy's status is not OK (error or WARN_ENVELOPE), when the filter is
 infeasible or unverified, or when the predicted next state leaves R; back to the policy path only after
-hysteresis_steps consecutive periods in which none of these holds. A non-finite measurement gives a zero
+hysteresis_steps x 2^min(k - 1, 6) consecutive periods in which none of these holds (k: switches so far, so a
+policy caught again and again flies less and less), and never with the port within handback_min_range_m
+(the backup that took over the final approach finishes it). A non-finite measurement gives a zero
 command (coast) and counts as a backup step.
 
 The Python here is the reference: scalar float64 arithmetic in the same order as the C (export/rta_codegen.py);
@@ -59,12 +63,14 @@ MODE_NAMES = ("policy", "filtered", "backup")
 C_SPEED, C_CORRIDOR, C_PLUME = 1, 2, 4
 # reasons for a backup step (info.reason)
 R_POLICY_ERROR, R_ENVELOPE, R_INFEASIBLE, R_UNRECOVERABLE, R_NONFINITE, R_HYSTERESIS = 1, 2, 4, 8, 16, 32
+MAX_DOUBLINGS = 6   # the hysteresis after k switches is hysteresis_steps * 2^min(k - 1, MAX_DOUBLINGS)
 
 POLICY_OK, POLICY_WARN_ENVELOPE = 0, 1  # the generated policy's status codes (export/codegen.py _STATUS)
 
-_RTA_KEYS = ("hysteresis_steps", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
+_RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
              "corridor_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
-             "recover_rate_deg_s", "recover_range_m", "recover_fov_deg")
+             "recover_rate_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
+             "recover_corridor_range_m")
 
 
 class RtaConfigError(ConfigError):
@@ -97,6 +103,7 @@ class RtaConstants:
     plume_max: float
     # [rta]
     hysteresis_steps: int
+    handback_min_range: float                 # m: no hand-back to the policy with the port closer than this
     filter_sweeps: int
     speed_decay: float
     corridor_decay: float
@@ -106,8 +113,10 @@ class RtaConstants:
     tighten_corridor: float
     tighten_plume: float
     recover_rate: float                       # rad/s
-    recover_range: float
+    recover_range: float                      # m: line-of-sight bound applies out to this
+    recover_fov_range: float                  # m: full bound (recover_fov) out to this, then relaxed linearly
     recover_cos_fov: float
+    recover_corridor_range: float             # m: corridor cone (extended) applies out to this
     table: dict = field(repr=False, default_factory=dict)
 
 
@@ -148,9 +157,11 @@ def rta_constants(sc: Scenario) -> RtaConstants:
     for k in ("speed_decay", "corridor_decay"):
         if not 0.0 < vals[k] <= 1.0:
             raise RtaConfigError(f"'rta.{k}' must be in (0, 1], got {vals[k]!r}")
-    for k in _RTA_KEYS[4:]:
+    for k in _RTA_KEYS[5:] + ("handback_min_range_m",):
         if vals[k] < 0:
             raise RtaConfigError(f"'rta.{k}' must be >= 0, got {vals[k]!r}")
+    if not vals["recover_fov_range_m"] < vals["recover_range_m"]:
+        raise RtaConfigError("'rta.recover_fov_range_m' must be < 'rta.recover_range_m'")
     if not 0.0 < vals["recover_fov_deg"] < 90.0:
         raise RtaConfigError(f"'rta.recover_fov_deg' must be in (0, 90), got {vals['recover_fov_deg']!r}")
     n = np.asarray(sc.target_axis, dtype=np.float64)
@@ -163,14 +174,17 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         speed_v0=cs.speed_v0, speed_k=cs.speed_k, corridor_range=cs.corridor_range,
         corridor_r0=cs.corridor_radius_at_port, corridor_tan=math.tan(math.radians(cs.corridor_half_angle_deg)),
         fov_min_range=cs.fov_min_range, plume_range=cs.plume_range, plume_max=cs.plume_max_force,
-        hysteresis_steps=int(vals["hysteresis_steps"]), filter_sweeps=int(vals["filter_sweeps"]),
+        hysteresis_steps=int(vals["hysteresis_steps"]), handback_min_range=float(vals["handback_min_range_m"]),
+        filter_sweeps=int(vals["filter_sweeps"]),
         speed_decay=float(vals["speed_decay"]), corridor_decay=float(vals["corridor_decay"]),
         lookahead=float(vals["corridor_lookahead_s"]),
         corridor_activation=cs.corridor_range + float(vals["corridor_activation_buffer_m"]),
         tighten_speed=float(vals["tighten_speed_m_s"]), tighten_corridor=float(vals["tighten_corridor_m"]),
         tighten_plume=float(vals["tighten_plume_N"]),
         recover_rate=math.radians(float(vals["recover_rate_deg_s"])), recover_range=float(vals["recover_range_m"]),
-        recover_cos_fov=math.cos(math.radians(float(vals["recover_fov_deg"]))), table=dict(t),
+        recover_fov_range=float(vals["recover_fov_range_m"]),
+        recover_cos_fov=math.cos(math.radians(float(vals["recover_fov_deg"]))),
+        recover_corridor_range=float(vals["recover_corridor_range_m"]), table=dict(t),
     )
 
 
@@ -336,6 +350,19 @@ def filter_force(c: RtaConstants, x, f_pol) -> FilterResult:
     return FilterResult(f, feasible, True, active_set, broken)
 
 
+def plume_only(c: RtaConstants, x, f) -> list[float]:
+    """The backup's force when the full filter is infeasible: only the plume half-space (always feasible:
+    it holds F = 0), by one projection, kept if the box clip leaves it satisfied (exact for an axis-aligned n)."""
+    r_p, _ = _port(c, x)
+    if _norm(r_p) > c.plume_range:
+        return list(f)
+    excess = _dot(c.n_axis, f) - (c.plume_max - c.tighten_plume)
+    if not excess > 0.0:
+        return list(f)
+    g = [min(max(f[i] - excess * c.n_axis[i], -c.f_max[i]), c.f_max[i]) for i in range(3)]
+    return g if _dot(c.n_axis, g) <= c.plume_max else list(f)
+
+
 # ------------------------------------------------------------------------------------------ recoverable set
 def predict(c: RtaConstants, x, u) -> list[float]:
     """Next state under the command u over one period: translation exact (ZOH), attitude to first order
@@ -362,9 +389,19 @@ def predict(c: RtaConstants, x, u) -> list[float]:
     return r1 + v1 + q1 + w1
 
 
+def los_cos_bound(c: RtaConstants, d: float) -> float:
+    """R's lower bound on the cosine of the line-of-sight angle at port distance d (fov min range <= d <=
+    recover_range): cos(recover_fov) out to recover_fov_range, then linear down to -1 (any angle) at
+    recover_range, the room the backup needs to finish the turnaround while it approaches."""
+    if d <= c.recover_fov_range:
+        return c.recover_cos_fov
+    return c.recover_cos_fov - (c.recover_cos_fov + 1.0) * ((d - c.recover_fov_range) / (c.recover_range - c.recover_fov_range))
+
+
 def recoverable(c: RtaConstants, x) -> bool:
-    """x in R: speed, corridor and collision margins >= 0, body rates within recover_rate, and line of sight
-    within recover_fov while min fov range <= d <= recover_range."""
+    """x in R: speed and collision margins >= 0, the corridor cone (extended beyond its range) holds out to
+    recover_corridor_range, body rates within recover_rate, and the line-of-sight cosine >= los_cos_bound(d)
+    while fov min range <= d <= recover_range."""
     r_p, _ = _port(c, x)
     d = _norm(r_p)
     if c.speed_v0 + c.speed_k * d - _norm(x[3:6]) < 0.0:
@@ -375,7 +412,7 @@ def recoverable(c: RtaConstants, x) -> bool:
     port = [r_p[i] + c.port_target[i] for i in range(3)]
     if all(c.box_lo[i] < port[i] < c.box_hi[i] for i in range(3)):
         return False  # inside the keep-out box
-    if d <= c.corridor_range:
+    if d <= c.recover_corridor_range:
         axial = _dot(r_p, c.n_axis)
         lat = [r_p[i] - axial * c.n_axis[i] for i in range(3)]
         if c.corridor_r0 + c.corridor_tan * axial - _norm(lat) < 0.0:
@@ -383,8 +420,8 @@ def recoverable(c: RtaConstants, x) -> bool:
     if c.fov_min_range <= d <= c.recover_range:
         axis = _rotate(x[6:10], c.port_body)
         rc_norm = _norm(c.port_body)
-        # angle(axis, -r_p) <= recover_fov  <=>  axis . (-r_p) >= cos * |axis| |r_p|
-        if -_dot(axis, r_p) < c.recover_cos_fov * rc_norm * d:
+        # cos(angle(axis, -r_p)) = axis . (-r_p) / (|axis| |r_p|) >= bound
+        if -_dot(axis, r_p) < los_cos_bound(c, d) * rc_norm * d:
             return False
     return True
 
@@ -396,6 +433,7 @@ class RtaState:
 
     mode: int = MODE_POLICY
     clean_steps: int = 0
+    switches: int = 0       # switches to the backup so far (each doubles the hysteresis, up to 2^MAX_DOUBLINGS)
 
 
 @dataclass
@@ -412,13 +450,26 @@ def _finite(x) -> bool:
     return all(math.isfinite(v) for v in x)
 
 
+def required_clean_steps(c: RtaConstants, switches: int) -> int:
+    """Clean periods in a row needed to hand back after `switches` switches to the backup."""
+    return c.hysteresis_steps << min(max(switches - 1, 0), MAX_DOUBLINGS)
+
+
+def _enter_backup(st: RtaState) -> None:
+    if st.mode != MODE_BACKUP:
+        st.clean_steps = 0
+        st.switches = min(st.switches + 1, 1 << 30)
+    st.mode = MODE_BACKUP
+
+
 def rta_step(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup) -> tuple[list[float], RtaInfo]:
     """One RTA decision. x: measured state (13,), u_pol: the policy's command (6,), backup: x -> (6,).
     Updates st in place, returns (command (6,), info)."""
     x = [float(v) for v in x]
     u_pol = [float(v) for v in u_pol]
     if not _finite(x):
-        st.mode, st.clean_steps = MODE_BACKUP, 0
+        _enter_backup(st)
+        st.clean_steps = 0
         return [0.0] * 6, RtaInfo(MODE_BACKUP, R_NONFINITE, 0, 0, int(policy_status), False)
     reason = 0
     if policy_status == POLICY_WARN_ENVELOPE:
@@ -436,17 +487,18 @@ def rta_step(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup
             if not recoverable(c, predict(c, x, cand)):
                 reason |= R_UNRECOVERABLE
     if st.mode == MODE_BACKUP:
-        st.clean_steps = st.clean_steps + 1 if reason == 0 else 0
-        if st.clean_steps < c.hysteresis_steps:
+        near = _norm(_port(c, x)[0]) <= c.handback_min_range
+        st.clean_steps = st.clean_steps + 1 if reason == 0 and not near else 0
+        if st.clean_steps < required_clean_steps(c, st.switches):
             reason |= R_HYSTERESIS
     if reason != 0:
-        if st.mode != MODE_BACKUP:
-            st.clean_steps = 0
-        st.mode = MODE_BACKUP
+        _enter_backup(st)
         out = [float(v) for v in backup(np.asarray(x))]
         fb = filter_force(c, x, out[0:3])  # the backup's force through the same filter, where it can be
         if fb.feasible:
             out = fb.force + out[3:6]
+        else:
+            out = plume_only(c, x, out[0:3]) + out[3:6]
         return out, RtaInfo(MODE_BACKUP, reason, fr.active, fr.predicted, int(policy_status), fr.feasible)
     st.mode = MODE_FILTERED if fr.changed else MODE_POLICY
     st.clean_steps = 0

@@ -231,18 +231,20 @@ def _wrapper_source(info: CInfo) -> str:
     rta = "" if not info.has_rta else f"""
 #include "{pf}_rta.h"
 
-/* n independent RTA instances: state[2 i .. 2 i + 1] = (mode, clean_steps), info[6 i ..] = the info fields */
+/* n independent RTA instances: state[3 i ..] = (mode, clean_steps, switches), info[6 i ..] = the info fields */
 static void rta_batch(int32_t *state, const {T} *in, {T} *out, int32_t *status, int32_t *info, size_t n)
 {{
     size_t i;
     for (i = 0u; i < n; ++i) {{
         {pf}_rta_state st;
         {pf}_rta_info inf;
-        st.mode = state[2u * i];
-        st.clean_steps = state[2u * i + 1u];
+        st.mode = state[3u * i];
+        st.clean_steps = state[3u * i + 1u];
+        st.switches = state[3u * i + 2u];
         status[i] = {pf}_rta_step(&st, in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT, &inf);
-        state[2u * i] = st.mode;
-        state[2u * i + 1u] = st.clean_steps;
+        state[3u * i] = st.mode;
+        state[3u * i + 1u] = st.clean_steps;
+        state[3u * i + 2u] = st.switches;
         info[6u * i] = inf.mode;
         info[6u * i + 1u] = inf.reason;
         info[6u * i + 2u] = inf.active;
