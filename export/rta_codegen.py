@@ -75,7 +75,7 @@ def render_rta(scenario_path: str | os.PathLike, prefix: str, ctype: str, genera
         "prefix": prefix, "P": prefix.upper(), "T": ctype, "generator": generator, "version": __version__,
         "scenario": sc.name, "scenario_hash": sc.hash,
         "hysteresis": c.hysteresis_steps, "sweeps": c.filter_sweeps, "max_hs": MAX_HALF_SPACES,
-        "max_doublings": MAX_DOUBLINGS, "handback": f"{c.handback_min_range:g}",
+        "max_doublings": MAX_DOUBLINGS, "dead_reckoning": c.dead_reckoning_steps, "handback": f"{c.handback_min_range:g}",
         "c": type("C", (), cdict),
         "l_max": _lits(tuple(float(v) for v in sc.torque_limit)),
         "gains": _lits([tuple(float(v) for v in row) for row in bl.ref.gains]),

@@ -38,8 +38,11 @@ Switching: to the backup when the policy's status is not OK (error or WARN_ENVEL
 infeasible or unverified, or when the predicted next state leaves R; back to the policy path only after
 hysteresis_steps x 2^min(k - 1, 6) consecutive periods in which none of these holds (k: switches so far, so a
 policy caught again and again flies less and less), and never with the port within handback_min_range_m
-(the backup that took over the final approach finishes it). A non-finite measurement gives a zero
-command (coast) and counts as a backup step.
+(the backup that took over the final approach finishes it).
+
+Bad measurements: a NaN/Inf or a frozen one (bit-identical to the previous period's) is not used; BACKUP flies
+on the RTA's own prediction from the last good state and the commands since (dead reckoning, at most
+dead_reckoning_steps periods; then zero command and an error status).
 
 The Python here is the reference: scalar float64 arithmetic in the same order as the C (export/rta_codegen.py);
 the SIL (rpod.sil.rta) checks the C against it.
@@ -63,11 +66,13 @@ MODE_NAMES = ("policy", "filtered", "backup")
 C_SPEED, C_CORRIDOR, C_PLUME = 1, 2, 4
 # reasons for a backup step (info.reason)
 R_POLICY_ERROR, R_ENVELOPE, R_INFEASIBLE, R_UNRECOVERABLE, R_NONFINITE, R_HYSTERESIS = 1, 2, 4, 8, 16, 32
+R_FROZEN = 64       # the measurement repeats the previous one bit for bit (a frozen sensor)
+RTA_OK, RTA_ERR_NONFINITE_INPUT, RTA_ERR_STALE_INPUT = 0, -1, -2   # <prefix>_rta_step's return values
 MAX_DOUBLINGS = 6   # the hysteresis after k switches is hysteresis_steps * 2^min(k - 1, MAX_DOUBLINGS)
 
 POLICY_OK, POLICY_WARN_ENVELOPE = 0, 1  # the generated policy's status codes (export/codegen.py _STATUS)
 
-_RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
+_RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "dead_reckoning_steps", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
              "corridor_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
              "recover_rate_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
              "recover_corridor_range_m")
@@ -104,6 +109,7 @@ class RtaConstants:
     # [rta]
     hysteresis_steps: int
     handback_min_range: float                 # m: no hand-back to the policy with the port closer than this
+    dead_reckoning_steps: int                 # periods flown on the predicted state when the measurement is bad
     filter_sweeps: int
     speed_decay: float
     corridor_decay: float
@@ -151,13 +157,13 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise RtaConfigError(f"'rta.{k}' must be a finite number, got {v!r}")
         vals[k] = v
-    for k in ("hysteresis_steps", "filter_sweeps"):
+    for k in ("hysteresis_steps", "filter_sweeps", "dead_reckoning_steps"):
         if not isinstance(vals[k], int) or not 1 <= vals[k] <= 1000:
             raise RtaConfigError(f"'rta.{k}' must be an integer in [1, 1000], got {vals[k]!r}")
     for k in ("speed_decay", "corridor_decay"):
         if not 0.0 < vals[k] <= 1.0:
             raise RtaConfigError(f"'rta.{k}' must be in (0, 1], got {vals[k]!r}")
-    for k in _RTA_KEYS[5:] + ("handback_min_range_m",):
+    for k in _RTA_KEYS[6:] + ("handback_min_range_m",):
         if vals[k] < 0:
             raise RtaConfigError(f"'rta.{k}' must be >= 0, got {vals[k]!r}")
     if not vals["recover_fov_range_m"] < vals["recover_range_m"]:
@@ -175,6 +181,7 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         corridor_r0=cs.corridor_radius_at_port, corridor_tan=math.tan(math.radians(cs.corridor_half_angle_deg)),
         fov_min_range=cs.fov_min_range, plume_range=cs.plume_range, plume_max=cs.plume_max_force,
         hysteresis_steps=int(vals["hysteresis_steps"]), handback_min_range=float(vals["handback_min_range_m"]),
+        dead_reckoning_steps=int(vals["dead_reckoning_steps"]),
         filter_sweeps=int(vals["filter_sweeps"]),
         speed_decay=float(vals["speed_decay"]), corridor_decay=float(vals["corridor_decay"]),
         lookahead=float(vals["corridor_lookahead_s"]),
@@ -427,6 +434,29 @@ def recoverable(c: RtaConstants, x) -> bool:
 
 
 # ------------------------------------------------------------------------------------------ the step
+def backup_command(c: RtaConstants, x, backup) -> list[float]:
+    """What BACKUP mode applies: the backup's command, its force through the same filter where that is
+    feasible, else with the plume half-space alone (plume_only)."""
+    out = [float(v) for v in np.asarray(backup(np.asarray(x, dtype=np.float64))).reshape(6)]
+    fb = filter_force(c, x, out[0:3])
+    if fb.feasible:
+        return fb.force + out[3:6]
+    return plume_only(c, x, out[0:3]) + out[3:6]
+
+
+class RtaBackup:
+    """BACKUP mode as a batched controller (states (n, 13) -> (n, 6)): the baseline through the filter."""
+
+    name = "rta-backup"
+
+    def __init__(self, sc: Scenario) -> None:
+        self.c = rta_constants(sc)
+        self.backup = BaselineController(sc)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        return np.array([backup_command(self.c, [float(v) for v in row], self.backup) for row in x])
+
 @dataclass
 class RtaState:
     """Caller-owned state (the C struct <prefix>_rta_state): mode and the hysteresis counter."""
@@ -434,6 +464,11 @@ class RtaState:
     mode: int = MODE_POLICY
     clean_steps: int = 0
     switches: int = 0       # switches to the backup so far (each doubles the hysteresis, up to 2^MAX_DOUBLINGS)
+    stale_steps: int = 0    # bad (non-finite or frozen) measurements in a row
+    have_estimate: int = 0  # estimate and last_command hold the last period's state and command
+    estimate: list = field(default_factory=lambda: [0.0] * 13)
+    last_command: list = field(default_factory=lambda: [0.0] * 6)
+    last_input: list = field(default_factory=lambda: [0.0] * 13)
 
 
 @dataclass
@@ -444,6 +479,7 @@ class RtaInfo:
     predicted: int       # C_* bits the policy's force would break
     policy_status: int
     feasible: bool
+    status: int = RTA_OK  # the step's return value (RTA_*)
 
 
 def _finite(x) -> bool:
@@ -455,22 +491,63 @@ def required_clean_steps(c: RtaConstants, switches: int) -> int:
     return c.hysteresis_steps << min(max(switches - 1, 0), MAX_DOUBLINGS)
 
 
+SWITCHES_MAX = 1 << 30
+
+
+def sanitize(c: RtaConstants, st: RtaState) -> None:
+    """A corrupted state (an unknown mode, counters out of range) is read as BACKUP with counters clamped."""
+    if st.mode not in (MODE_POLICY, MODE_FILTERED, MODE_BACKUP):
+        st.mode = MODE_BACKUP
+    st.clean_steps = min(max(st.clean_steps, 0), c.hysteresis_steps << MAX_DOUBLINGS)
+    st.switches = min(max(st.switches, 0), SWITCHES_MAX)
+    st.stale_steps = min(max(st.stale_steps, 0), c.dead_reckoning_steps + 1)
+    est_ok = all(math.isfinite(v) and abs(v) <= 1e9 for v in st.estimate + st.last_command)
+    qn2 = sum(v * v for v in st.estimate[6:10]) if est_ok else 0.0
+    if st.have_estimate != 1 or not est_ok or not 0.25 <= qn2 <= 4.0:
+        st.have_estimate = 0
+
+
 def _enter_backup(st: RtaState) -> None:
     if st.mode != MODE_BACKUP:
         st.clean_steps = 0
-        st.switches = min(st.switches + 1, 1 << 30)
+        st.switches = min(st.switches + 1, SWITCHES_MAX)
     st.mode = MODE_BACKUP
 
 
-def rta_step(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup) -> tuple[list[float], RtaInfo]:
-    """One RTA decision. x: measured state (13,), u_pol: the policy's command (6,), backup: x -> (6,).
-    Updates st in place, returns (command (6,), info)."""
-    x = [float(v) for v in x]
+def rta_step(c: RtaConstants, st: RtaState, y, u_pol, policy_status: int, backup) -> tuple[list[float], RtaInfo]:
+    """One RTA period. y: the measured state (13,), u_pol: the policy's command for it (6,) and its status,
+    backup: x -> (6,). Updates st in place, returns (command (6,), info).
+
+    A measurement that is not finite or repeats the previous one exactly (frozen) is not used: the RTA flies
+    BACKUP on its own prediction of the state (dead reckoning from the last good state and the commands
+    since) for up to dead_reckoning_steps periods, then commands zero (coast) with an error status."""
+    y = [float(v) for v in y]
     u_pol = [float(v) for v in u_pol]
-    if not _finite(x):
-        _enter_backup(st)
-        st.clean_steps = 0
-        return [0.0] * 6, RtaInfo(MODE_BACKUP, R_NONFINITE, 0, 0, int(policy_status), False)
+    sanitize(c, st)
+    finite = _finite(y)
+    frozen = st.have_estimate == 1 and finite and y == st.last_input
+    st.last_input = list(y)
+    if finite and not frozen:
+        st.stale_steps = 0
+        out, info = _decide(c, st, y, u_pol, policy_status, backup)
+        st.estimate, st.last_command, st.have_estimate = list(y), list(out), 1
+        return out, info
+    st.stale_steps = min(st.stale_steps + 1, c.dead_reckoning_steps + 1)
+    reason = R_NONFINITE if not finite else R_FROZEN
+    _enter_backup(st)
+    st.clean_steps = 0
+    if st.have_estimate == 1 and st.stale_steps <= c.dead_reckoning_steps:
+        x = predict(c, st.estimate, st.last_command)
+        out = backup_command(c, x, backup)
+        st.estimate, st.last_command = x, list(out)
+        return out, RtaInfo(MODE_BACKUP, reason, 0, 0, int(policy_status), False)
+    st.have_estimate = 0
+    status = RTA_ERR_NONFINITE_INPUT if not finite else RTA_ERR_STALE_INPUT
+    return [0.0] * 6, RtaInfo(MODE_BACKUP, reason, 0, 0, int(policy_status), False, status)
+
+
+def _decide(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup) -> tuple[list[float], RtaInfo]:
+    """The decision on a good measurement x: policy, filtered or backup."""
     reason = 0
     if policy_status == POLICY_WARN_ENVELOPE:
         reason |= R_ENVELOPE
@@ -493,12 +570,7 @@ def rta_step(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup
             reason |= R_HYSTERESIS
     if reason != 0:
         _enter_backup(st)
-        out = [float(v) for v in backup(np.asarray(x))]
-        fb = filter_force(c, x, out[0:3])  # the backup's force through the same filter, where it can be
-        if fb.feasible:
-            out = fb.force + out[3:6]
-        else:
-            out = plume_only(c, x, out[0:3]) + out[3:6]
+        out = backup_command(c, x, backup)
         return out, RtaInfo(MODE_BACKUP, reason, fr.active, fr.predicted, int(policy_status), fr.feasible)
     st.mode = MODE_FILTERED if fr.changed else MODE_POLICY
     st.clean_steps = 0

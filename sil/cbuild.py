@@ -219,7 +219,13 @@ def _cdef(info: CInfo) -> str:
             f"int32_t {info.prefix}_step(const {T} in[{info.n_in}], {T} out[{info.n_out}]);\n"
             f"void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n);\n")
     if info.has_rta:
-        cdef += (f"void rta_batch(int32_t *state, const {T} *in, {T} *out, int32_t *status, int32_t *info, size_t n);\n"
+        pf = info.prefix
+        cdef += (f"typedef struct {{ int32_t mode; int32_t clean_steps; int32_t switches; int32_t stale_steps; "
+                 f"int32_t have_estimate; double estimate[13]; double last_command[6]; {T} last_input[13]; }} "
+                 f"{pf}_rta_state;\n"
+                 f"void {pf}_rta_init({pf}_rta_state *st);\n"
+                 f"void rta_batch({pf}_rta_state *states, const int64_t *idx, const {T} *in, {T} *out, int32_t *status, "
+                 f"int32_t *info, size_t n);\n"
                  f"void backup_batch(const {T} *in, {T} *out, size_t n);\n")
     return cdef
 
@@ -231,20 +237,14 @@ def _wrapper_source(info: CInfo) -> str:
     rta = "" if not info.has_rta else f"""
 #include "{pf}_rta.h"
 
-/* n independent RTA instances: state[3 i ..] = (mode, clean_steps, switches), info[6 i ..] = the info fields */
-static void rta_batch(int32_t *state, const {T} *in, {T} *out, int32_t *status, int32_t *info, size_t n)
+/* RTA instances states[idx[i]] for the inputs in[i]; info[6 i ..] = the info fields */
+static void rta_batch({pf}_rta_state *states, const int64_t *idx, const {T} *in, {T} *out, int32_t *status,
+                      int32_t *info, size_t n)
 {{
     size_t i;
     for (i = 0u; i < n; ++i) {{
-        {pf}_rta_state st;
         {pf}_rta_info inf;
-        st.mode = state[3u * i];
-        st.clean_steps = state[3u * i + 1u];
-        st.switches = state[3u * i + 2u];
-        status[i] = {pf}_rta_step(&st, in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT, &inf);
-        state[3u * i] = st.mode;
-        state[3u * i + 1u] = st.clean_steps;
-        state[3u * i + 2u] = st.switches;
+        status[i] = {pf}_rta_step(&states[idx[i]], in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT, &inf);
         info[6u * i] = inf.mode;
         info[6u * i + 1u] = inf.reason;
         info[6u * i + 2u] = inf.active;

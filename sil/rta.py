@@ -40,7 +40,7 @@ class CRta:
         self.ffi, self.lib = self.built.ffi, self.built.lib
         self.dtype = np.dtype(self.info.np_dtype)
         self.ptr = f"{self.info.ctype} *"
-        self.state = np.zeros((0, 3), dtype=np.int32)
+        self.states = None
         self.last_info = np.zeros((0, 6), dtype=np.int32)
         self.last_status = np.zeros(0, dtype=np.int32)
 
@@ -64,19 +64,31 @@ class CRta:
         return out.astype(np.float64)
 
     def reset(self, n: int) -> None:
-        self.state = np.zeros((n, 3), dtype=np.int32)  # mode POLICY, nothing pending, no switch (rta_init)
+        """n fresh instances (<prefix>_rta_init)."""
+        self.states = self.ffi.new(f"{self.info.prefix}_rta_state[]", max(n, 1))
+        init = getattr(self.lib, f"{self.info.prefix}_rta_init")
+        for i in range(n):
+            init(self.states + i)
+
+    def counters(self, i: int) -> list[int]:
+        st = self.states[i]
+        return [st.mode, st.clean_steps, st.switches]
+
+    def set_counters(self, i: int, mode: int, clean: int, switches: int) -> None:
+        st = self.states[i]
+        st.mode, st.clean_steps, st.switches = mode, clean, switches
 
     def step(self, idx: np.ndarray, x: np.ndarray) -> np.ndarray:
         """One RTA period for the instances idx at measured states x (len(idx), 13) -> commands (float64)."""
         a = np.ascontiguousarray(np.asarray(x).reshape(-1, 13), dtype=self.dtype)
-        st = np.ascontiguousarray(self.state[idx])
+        ii = np.ascontiguousarray(idx, dtype=np.int64)
         out = np.zeros((len(a), 6), dtype=self.dtype)
         status = np.zeros(len(a), dtype=np.int32)
         info = np.zeros((len(a), 6), dtype=np.int32)
         if len(a):
-            self.lib.rta_batch(self._buf(st, "int32_t *"), self._buf(a, f"const {self.ptr}"), self._buf(out, self.ptr),
-                               self._buf(status, "int32_t *"), self._buf(info, "int32_t *"), len(a))
-        self.state[idx] = st
+            self.lib.rta_batch(self.states, self._buf(ii, "const int64_t *"), self._buf(a, f"const {self.ptr}"),
+                               self._buf(out, self.ptr), self._buf(status, "int32_t *"), self._buf(info, "int32_t *"),
+                               len(a))
         self.last_info, self.last_status = info, status
         return out.astype(np.float64)
 
@@ -90,9 +102,12 @@ def compare_states(crta: CRta, sc: Scenario, x: np.ndarray, rta_state: np.ndarra
     c = rta_constants(sc)
     backup = BaselineController(sc)
     xq = np.asarray(x, dtype=crta.dtype)
-    crta.state = np.array(rta_state, dtype=np.int32)
+    crta.reset(len(xq))
+    for i, (m, cl, sw) in enumerate(np.asarray(rta_state, dtype=np.int64)):
+        crta.set_counters(i, int(m), int(cl), int(sw))
     out_c = crta.step(np.arange(len(xq)), xq)
-    info_c, state_c = crta.last_info.copy(), crta.state.copy()
+    info_c = crta.last_info.copy()
+    state_c = np.array([crta.counters(i) for i in range(len(xq))])
     u_pol, status = crta.policy(xq)
     lim = np.asarray(sc.action_limit)
     mism, worst = [], 0.0
@@ -101,7 +116,7 @@ def compare_states(crta: CRta, sc: Scenario, x: np.ndarray, rta_state: np.ndarra
         u, inf = rta_step(c, st, xq[i].astype(np.float64), u_pol[i], int(status[i]), backup)
         err = float(np.max(np.abs(np.asarray(u) - out_c[i]) / lim))
         worst = max(worst, err)
-        same = _ref_info(inf) == info_c[i].tolist() and [st.mode, st.clean_steps, st.switches] == state_c[i].tolist()
+        same = _ref_info(inf) + [inf.status] == info_c[i].tolist() + [int(crta.last_status[i])] and [st.mode, st.clean_steps, st.switches] == state_c[i].tolist()
         if not same or err > TOLERANCE_FRACTION:
             mism.append({"i": i, "c": info_c[i].tolist() + state_c[i].tolist(),
                          "ref": _ref_info(inf) + [st.mode, st.clean_steps, st.switches], "err_fraction": err})
@@ -134,7 +149,7 @@ def closed_loop_lockstep(crta: CRta, sc: Scenario, x0: np.ndarray, steps: int) -
         for k, i in enumerate(idx):
             r = ref.last_info[k]
             st = ref.states[int(i)]
-            if _ref_info(r) != info_c[k].tolist() or [st.mode, st.clean_steps, st.switches] != crta.state[i].tolist():
+            if _ref_info(r) != info_c[k].tolist() or [st.mode, st.clean_steps, st.switches] != crta.counters(int(i)):
                 mism += 1
         worst = max(worst, float(np.max(np.abs(u_c - u_r) / lim)))
         calls += idx.size

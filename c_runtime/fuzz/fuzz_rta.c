@@ -1,0 +1,85 @@
+/*
+ * fuzz_rta.c: libFuzzer harness for the generated run-time assurance (test code, not flight code).
+ *
+ * Build (clang): -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -DFUZZ_PREFIX_H='"rpod_policy_rta.h"'
+ *   with rpod_policy.c and rpod_policy_rta.c; FUZZ_F_MAX / FUZZ_L_MAX: the force / torque limits.
+ *
+ * The input is 12 bytes of caller state (mode, clean_steps, switches: any int32, also corrupted ones) then
+ * the state vector: raw IEEE-754 bit patterns (first byte even) or 16-bit fixed point of plausible size.
+ * Invariants checked on every call (trap on breach):
+ *   - status is RPOD_POLICY_RTA_OK or RPOD_POLICY_RTA_ERR_NONFINITE_INPUT, the latter exactly when an input is
+ *     NaN or +-Inf, and then every output is 0 and the mode BACKUP;
+ *   - OK gives finite outputs within the actuator limits, a mode in {POLICY, FILTERED, BACKUP}, the state's
+ *     mode equal to info.mode, counters in range;
+ *   - the same state and input give the same bits again (determinism).
+ */
+#include <stddef.h>
+#include <stdint.h>
+#include <string.h>
+
+#include "rpod_policy_rta.h"
+
+#define CHECK(c) do { if (!(c)) { __builtin_trap(); } } while (0)
+
+static int is_finite(float v)
+{
+    return (v == v) && (v <= 3.40282347e38f) && (v >= -3.40282347e38f);
+}
+
+int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
+
+int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
+{
+    static const float f_max[3] = FUZZ_F_MAX;
+    static const float l_max[3] = FUZZ_L_MAX;
+    rpod_policy_rta_state st;
+    rpod_policy_rta_state st2;
+    rpod_policy_rta_info info;
+    rpod_policy_rta_info info2;
+    float in[RPOD_POLICY_N_IN];
+    float out[RPOD_POLICY_N_OUT];
+    float again[RPOD_POLICY_N_OUT];
+    size_t i;
+    int any_nonfinite = 0;
+    int32_t s;
+    int32_t s2;
+
+    if (size < 13u) {
+        return 0;
+    }
+    memcpy(&st, data, sizeof st);
+    data += sizeof st;
+    size -= sizeof st;
+    memset(in, 0, sizeof in);
+    if ((data[0] & 1u) == 0u) {
+        size_t n = (size - 1u) < sizeof in ? (size - 1u) : sizeof in;
+        memcpy(in, data + 1, n);
+    } else {
+        for (i = 0; i < RPOD_POLICY_N_IN && 1u + 2u * i + 1u < size; i++) {
+            int16_t q;
+            memcpy(&q, data + 1u + 2u * i, sizeof q);
+            in[i] = (float)q / ((data[0] & 2u) ? 1000.0f : 30.0f);
+        }
+    }
+    for (i = 0; i < RPOD_POLICY_N_IN; i++) {
+        any_nonfinite |= !is_finite(in[i]);
+    }
+    st2 = st;
+    s = rpod_policy_rta_step(&st, in, out, &info);
+    CHECK(s == RPOD_POLICY_RTA_OK || s == RPOD_POLICY_RTA_ERR_NONFINITE_INPUT);
+    CHECK((s == RPOD_POLICY_RTA_ERR_NONFINITE_INPUT) == (any_nonfinite != 0));
+    CHECK(info.mode >= 0 && info.mode <= 2 && st.mode == info.mode);
+    CHECK(st.clean_steps >= 0 && st.switches >= 0);
+    for (i = 0; i < 3; i++) {
+        if (s != RPOD_POLICY_RTA_OK) {
+            CHECK(out[i] == 0.0f && out[3 + i] == 0.0f && info.mode == RPOD_POLICY_RTA_MODE_BACKUP);
+        } else {
+            CHECK(is_finite(out[i]) && out[i] <= f_max[i] && out[i] >= -f_max[i]);
+            CHECK(is_finite(out[3 + i]) && out[3 + i] <= l_max[i] && out[3 + i] >= -l_max[i]);
+        }
+    }
+    s2 = rpod_policy_rta_step(&st2, in, again, &info2);
+    CHECK(s2 == s && memcmp(out, again, sizeof out) == 0 && memcmp(&info, &info2, sizeof info) == 0);
+    CHECK(memcmp(&st, &st2, sizeof st) == 0);
+    return 0;
+}

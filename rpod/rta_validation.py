@@ -1,0 +1,66 @@
+"""How the recoverable set R of the RTA (rpod.rta.recoverable) is established: Monte Carlo of the backup.
+
+States are drawn broadly around the approach (port distance 1-20 m, any approach direction within 60 deg
+of the docking axis, any attitude error up to 180 deg, any speed up to the limit, rates up to 8 deg/s per
+axis), the ones inside R are kept, and BACKUP mode as the RTA flies it (rpod.rta.RtaBackup: the baseline,
+its force through the filter) flies each of them for the test episode on the nominal plant. R is supported where every such run keeps every constraint (margins
+measured at every step, as rpod.montecarlo) and docks; `validate_recoverable` reports the counts and the
+worst margins, and keeps the failing states for inspection.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rpod.config import Scenario
+from rpod.montecarlo import simulate, summarize
+from rpod.rotations import quat_mul, quat_rotate
+from rpod.rta import RtaBackup, recoverable, rta_constants
+
+
+def _random_rotation(rng: np.random.Generator, n: int, max_angle: float) -> np.ndarray:
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    ang = rng.uniform(0.0, max_angle, n)
+    return np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * axis], 1)
+
+
+def sample_states(sc: Scenario, n: int, seed: int) -> np.ndarray:
+    """n broad candidate states (n, 13) around the approach (not yet filtered by R)."""
+    rng = np.random.default_rng(seed)
+    c = rta_constants(sc)
+    n_axis = np.asarray(c.n_axis)
+    d = rng.uniform(1.0, 20.0, n)
+    dirs = rng.normal(size=(n, 3))
+    dirs -= (dirs @ n_axis)[:, None] * n_axis
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    off = rng.uniform(0.0, math.radians(60.0), n)
+    u = np.cos(off)[:, None] * n_axis + np.sin(off)[:, None] * dirs
+    r_p = d[:, None] * u
+    q = quat_mul(np.broadcast_to(sc.q_des, (n, 4)), _random_rotation(rng, n, math.pi))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    com = r_p + np.asarray(sc.port_target) - quat_rotate(q, np.broadcast_to(sc.port_body, (n, 3)))
+    vdir = rng.normal(size=(n, 3))
+    vdir /= np.linalg.norm(vdir, axis=1, keepdims=True)
+    vmax = c.speed_v0 + c.speed_k * d
+    v = vdir * (rng.uniform(0.0, 1.0, n) * vmax)[:, None]
+    w = rng.uniform(-1.0, 1.0, (n, 3)) * math.radians(8.0)
+    return np.concatenate([com, v, q, w], 1)
+
+
+def validate_recoverable(sc: Scenario, candidates: int, seed: int) -> dict:
+    """Fly the backup from the candidates inside R; counts of docks, violations, collisions."""
+    c = rta_constants(sc)
+    x = sample_states(sc, candidates, seed)
+    inside = np.array([recoverable(c, row) for row in x])
+    x_r = x[inside]
+    res = simulate(RtaBackup(sc), x_r, sc, sc.test_episode_s)
+    s = summarize(res, sc)
+    viol = np.zeros(len(x_r), bool)
+    for h in res.margins.values():
+        viol |= np.nanmin(np.where(np.isnan(h), np.inf, h), axis=1) < 0
+    return {"candidates": candidates, "in_R": int(inside.sum()), "docked": s["docked"],
+            "collided": s["collided"], "violating_runs": int(viol.sum()),
+            "constraints": s["constraints"], "failing_states": x_r[viol | ~res.docked].tolist()}
