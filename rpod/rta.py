@@ -28,7 +28,8 @@ Worst-case cost: FILTER_SWEEPS x (1 ball + 5 half-space + 1 box projections) (~4
 
 Recoverable set R (where the backup is known to recover; tests/test_rta.py and `rpod faults` measure it by
 flying the backup from states of R): the speed and collision margins are >= 0, the corridor cone (extended
-beyond its range) holds out to recover_corridor_range_m, every body rate is within recover_rate_deg_s, and
+beyond its range) holds out to recover_corridor_range_m, every body rate is within recover_rate_deg_s
+(recover_rate_far_deg_s beyond recover_fov_range_m), and
 while the port distance d is in [fov min range, recover_range_m] the cosine of the line-of-sight angle is at
 least cos(recover_fov_deg) out to recover_fov_range_m, then a bound relaxed linearly to -1 at recover_range_m.
 The RTA predicts the next state under the command it would apply (translation exact, attitude to first
@@ -74,7 +75,7 @@ POLICY_OK, POLICY_WARN_ENVELOPE = 0, 1  # the generated policy's status codes (e
 
 _RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "dead_reckoning_steps", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
              "corridor_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
-             "recover_rate_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
+             "recover_rate_deg_s", "recover_rate_far_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
              "recover_corridor_range_m")
 
 
@@ -118,7 +119,8 @@ class RtaConstants:
     tighten_speed: float
     tighten_corridor: float
     tighten_plume: float
-    recover_rate: float                       # rad/s
+    recover_rate: float                       # rad/s, with the port within recover_fov_range
+    recover_rate_far: float                   # rad/s, farther out
     recover_range: float                      # m: line-of-sight bound applies out to this
     recover_fov_range: float                  # m: full bound (recover_fov) out to this, then relaxed linearly
     recover_cos_fov: float
@@ -188,7 +190,8 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         corridor_activation=cs.corridor_range + float(vals["corridor_activation_buffer_m"]),
         tighten_speed=float(vals["tighten_speed_m_s"]), tighten_corridor=float(vals["tighten_corridor_m"]),
         tighten_plume=float(vals["tighten_plume_N"]),
-        recover_rate=math.radians(float(vals["recover_rate_deg_s"])), recover_range=float(vals["recover_range_m"]),
+        recover_rate=math.radians(float(vals["recover_rate_deg_s"])),
+        recover_rate_far=math.radians(float(vals["recover_rate_far_deg_s"])), recover_range=float(vals["recover_range_m"]),
         recover_fov_range=float(vals["recover_fov_range_m"]),
         recover_cos_fov=math.cos(math.radians(float(vals["recover_fov_deg"]))),
         recover_corridor_range=float(vals["recover_corridor_range_m"]), table=dict(t),
@@ -407,14 +410,15 @@ def los_cos_bound(c: RtaConstants, d: float) -> float:
 
 def recoverable(c: RtaConstants, x) -> bool:
     """x in R: speed and collision margins >= 0, the corridor cone (extended beyond its range) holds out to
-    recover_corridor_range, body rates within recover_rate, and the line-of-sight cosine >= los_cos_bound(d)
+    recover_corridor_range, body rates within recover_rate (recover_rate_far beyond recover_fov_range), and the line-of-sight cosine >= los_cos_bound(d)
     while fov min range <= d <= recover_range."""
     r_p, _ = _port(c, x)
     d = _norm(r_p)
     if c.speed_v0 + c.speed_k * d - _norm(x[3:6]) < 0.0:
         return False
+    rate = c.recover_rate if d <= c.recover_fov_range else c.recover_rate_far
     for i in range(3):
-        if not abs(x[10 + i]) <= c.recover_rate:
+        if not abs(x[10 + i]) <= rate:
             return False
     port = [r_p[i] + c.port_target[i] for i in range(3)]
     if all(c.box_lo[i] < port[i] < c.box_hi[i] for i in range(3)):
