@@ -125,9 +125,10 @@ def compare_states(crta: CRta, sc: Scenario, x: np.ndarray, rta_state: np.ndarra
             "worst_err_fraction_of_limit": worst, "modes": modes, "pass": not mism}
 
 
-def closed_loop_lockstep(crta: CRta, sc: Scenario, x0: np.ndarray, steps: int) -> dict:
+def closed_loop_lockstep(crta: CRta, sc: Scenario, x0: np.ndarray, steps: int, measure=None) -> dict:
     """Fly the C RTA closed loop; at every step run the reference on the same measurement with its own
-    state and compare decisions, states and commands (within 1e-5 x limit); apply the C command."""
+    state and compare decisions, states and commands (within 1e-5 x limit); apply the C command.
+    measure(t, idx, x) -> measured states (a sensor fault, rpod.sil.faults.make_measure) or None."""
     ref = RtaReference(sc, crta.policy)
     n = len(x0)
     ref.reset(n)
@@ -138,20 +139,22 @@ def closed_loop_lockstep(crta: CRta, sc: Scenario, x0: np.ndarray, steps: int) -
     dock = np.zeros(n, bool)
     mism, worst, calls = 0, 0.0, 0
     modes = np.zeros(3, dtype=np.int64)
-    for _ in range(steps):
+    for t in range(steps):
         idx = np.flatnonzero(~done)
         if idx.size == 0:
             break
-        xm = x[idx].astype(crta.dtype).astype(np.float64)
+        y = x[idx] if measure is None else measure(t, idx, x[idx])
+        xm = y.astype(crta.dtype).astype(np.float64)
         u_c = crta.step(idx, xm)
         info_c = crta.last_info
         u_r = ref.step(idx, xm)
         for k, i in enumerate(idx):
             r = ref.last_info[k]
             st = ref.states[int(i)]
-            if _ref_info(r) != info_c[k].tolist() or [st.mode, st.clean_steps, st.switches] != crta.counters(int(i)):
+            if _ref_info(r) + [r.status] != info_c[k].tolist() + [int(crta.last_status[k])] or [st.mode, st.clean_steps, st.switches] != crta.counters(int(i)):
                 mism += 1
         worst = max(worst, float(np.max(np.abs(u_c - u_r) / lim)))
+        u_c = np.where(np.isfinite(u_c), u_c, 0.0)
         calls += idx.size
         modes += np.bincount(info_c[:, 0], minlength=3)
         xn = step(x[idx], saturate(u_c, sc), sc.dt, sc)

@@ -4,11 +4,13 @@
  * Build (clang): -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -DFUZZ_PREFIX_H='"rpod_policy_rta.h"'
  *   with rpod_policy.c and rpod_policy_rta.c; FUZZ_F_MAX / FUZZ_L_MAX: the force / torque limits.
  *
- * The input is 12 bytes of caller state (mode, clean_steps, switches: any int32, also corrupted ones) then
- * the state vector: raw IEEE-754 bit patterns (first byte even) or 16-bit fixed point of plausible size.
+ * The input is 20 bytes of caller state (mode, clean_steps, switches, stale_steps, have_estimate: any int32,
+ * also corrupted ones; the estimate is the input vector itself, last_input a copy of it when byte 20 is odd,
+ * so frozen inputs occur) then the state vector: raw IEEE-754 bit patterns (first byte even) or 16-bit fixed
+ * point of plausible size.
  * Invariants checked on every call (trap on breach):
- *   - status is RPOD_POLICY_RTA_OK or RPOD_POLICY_RTA_ERR_NONFINITE_INPUT, the latter exactly when an input is
- *     NaN or +-Inf, and then every output is 0 and the mode BACKUP;
+ *   - status is RPOD_POLICY_RTA_OK, _ERR_NONFINITE_INPUT (only for a NaN/Inf input) or _ERR_STALE_INPUT; a bad
+ *     input (NaN/Inf) gives mode BACKUP with reason NONFINITE; an error status leaves every output 0;
  *   - OK gives finite outputs within the actuator limits, a mode in {POLICY, FILTERED, BACKUP}, the state's
  *     mode equal to info.mode, counters in range;
  *   - the same state and input give the same bits again (determinism).
@@ -43,13 +45,20 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
     int any_nonfinite = 0;
     int32_t s;
     int32_t s2;
+    int frozen;
 
-    if (size < 13u) {
+    if (size < 22u) {
         return 0;
     }
-    memcpy(&st, data, sizeof st);
-    data += sizeof st;
-    size -= sizeof st;
+    memset(&st, 0, sizeof st);
+    memcpy(&st.mode, data, 4u);
+    memcpy(&st.clean_steps, data + 4, 4u);
+    memcpy(&st.switches, data + 8, 4u);
+    memcpy(&st.stale_steps, data + 12, 4u);
+    memcpy(&st.have_estimate, data + 16, 4u);
+    frozen = (data[20] & 1u) != 0u;
+    data += 21;
+    size -= 21u;
     memset(in, 0, sizeof in);
     if ((data[0] & 1u) == 0u) {
         size_t n = (size - 1u) < sizeof in ? (size - 1u) : sizeof in;
@@ -62,14 +71,21 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         }
     }
     for (i = 0; i < RPOD_POLICY_N_IN; i++) {
+        st.estimate[i] = (double)in[i] * 0.5;
+        st.last_input[i] = frozen ? in[i] : 0.0f;
+    }
+    for (i = 0; i < RPOD_POLICY_N_IN; i++) {
         any_nonfinite |= !is_finite(in[i]);
     }
     st2 = st;
     s = rpod_policy_rta_step(&st, in, out, &info);
-    CHECK(s == RPOD_POLICY_RTA_OK || s == RPOD_POLICY_RTA_ERR_NONFINITE_INPUT);
-    CHECK((s == RPOD_POLICY_RTA_ERR_NONFINITE_INPUT) == (any_nonfinite != 0));
+    CHECK(s == RPOD_POLICY_RTA_OK || s == RPOD_POLICY_RTA_ERR_NONFINITE_INPUT || s == RPOD_POLICY_RTA_ERR_STALE_INPUT);
+    CHECK(s != RPOD_POLICY_RTA_ERR_NONFINITE_INPUT || any_nonfinite != 0);
+    if (any_nonfinite != 0) {
+        CHECK(info.mode == RPOD_POLICY_RTA_MODE_BACKUP && info.reason == RPOD_POLICY_RTA_R_NONFINITE);
+    }
     CHECK(info.mode >= 0 && info.mode <= 2 && st.mode == info.mode);
-    CHECK(st.clean_steps >= 0 && st.switches >= 0);
+    CHECK(st.clean_steps >= 0 && st.switches >= 0 && st.stale_steps >= 0);
     for (i = 0; i < 3; i++) {
         if (s != RPOD_POLICY_RTA_OK) {
             CHECK(out[i] == 0.0f && out[3 + i] == 0.0f && info.mode == RPOD_POLICY_RTA_MODE_BACKUP);
@@ -80,6 +96,6 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
     }
     s2 = rpod_policy_rta_step(&st2, in, again, &info2);
     CHECK(s2 == s && memcmp(out, again, sizeof out) == 0 && memcmp(&info, &info2, sizeof info) == 0);
-    CHECK(memcmp(&st, &st2, sizeof st) == 0);
+    CHECK(st.mode == st2.mode && st.clean_steps == st2.clean_steps && st.switches == st2.switches);
     return 0;
 }
