@@ -19,7 +19,8 @@ Filter (force F in I, N; m the mass, dt the period; exact zero-order-hold transl
   corridor cone at its axial distance, |e_j . P| <= (r0 + tan(a) n . P)/sqrt 2 for the two axes e_j across the
   target axis n (4 half-spaces, affine in F, conservative: the square is inside the cone), each with the
   decay gamma_c. Active once the look-ahead port distance is within range + activation buffer;
-* plume: inside the plume range (at the current state), n . F <= max_force (1 half-space).
+* plume: inside the plume range + plume_activation_buffer_m (at the current state: a margin for navigation
+  error), n . F <= max_force (1 half-space).
 
 The QP  min |F - F_pol|^2  s.t. ball, half-spaces and box  is solved by Dykstra's alternating projections with
 a fixed number of sweeps (FILTER_SWEEPS), each set tightened by a small margin, followed by an exact check of
@@ -74,7 +75,7 @@ MAX_DOUBLINGS = 6   # the hysteresis after k switches is hysteresis_steps * 2^mi
 POLICY_OK, POLICY_WARN_ENVELOPE = 0, 1  # the generated policy's status codes (export/codegen.py _STATUS)
 
 _RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "dead_reckoning_steps", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
-             "corridor_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
+             "corridor_activation_buffer_m", "plume_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
              "recover_rate_deg_s", "recover_rate_far_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
              "recover_corridor_range_m")
 
@@ -116,6 +117,7 @@ class RtaConstants:
     corridor_decay: float
     lookahead: float
     corridor_activation: float                # look-ahead port distance below which the corridor filter applies
+    plume_activation: float                   # port distance below which the plume filter applies
     tighten_speed: float
     tighten_corridor: float
     tighten_plume: float
@@ -188,6 +190,7 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         speed_decay=float(vals["speed_decay"]), corridor_decay=float(vals["corridor_decay"]),
         lookahead=float(vals["corridor_lookahead_s"]),
         corridor_activation=cs.corridor_range + float(vals["corridor_activation_buffer_m"]),
+        plume_activation=cs.plume_range + float(vals["plume_activation_buffer_m"]),
         tighten_speed=float(vals["tighten_speed_m_s"]), tighten_corridor=float(vals["tighten_corridor_m"]),
         tighten_plume=float(vals["tighten_plume_N"]),
         recover_rate=math.radians(float(vals["recover_rate_deg_s"])),
@@ -290,7 +293,7 @@ def filter_sets(c: RtaConstants, x) -> tuple[_Sets, _Sets, bool]:
                 exact.hs.append((unit, bound / scale, C_CORRIDOR))
                 tight.hs.append((unit, (bound - c.tighten_corridor * a_norm) / scale, C_CORRIDOR))
     # plume: braking force n . F <= max, inside the range at the current state
-    if d <= c.plume_range:
+    if d <= c.plume_activation:
         exact.hs.append((list(c.n_axis), c.plume_max, C_PLUME))
         tight.hs.append((list(c.n_axis), c.plume_max - c.tighten_plume, C_PLUME))
     return exact, tight, ok
@@ -364,7 +367,7 @@ def plume_only(c: RtaConstants, x, f) -> list[float]:
     """The backup's force when the full filter is infeasible: only the plume half-space (always feasible:
     it holds F = 0), by one projection, kept if the box clip leaves it satisfied (exact for an axis-aligned n)."""
     r_p, _ = _port(c, x)
-    if _norm(r_p) > c.plume_range:
+    if _norm(r_p) > c.plume_activation:
         return list(f)
     excess = _dot(c.n_axis, f) - (c.plume_max - c.tighten_plume)
     if not excess > 0.0:
