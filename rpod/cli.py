@@ -164,6 +164,31 @@ def cmd_faults(args: argparse.Namespace) -> dict:
     return res
 
 
+def cmd_rta_cost(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from rpod.config import load_scenario
+    from rpod.sil.rta_cost import corpus_inputs, host_time, instructions, mc_states
+
+    sc = load_scenario(args.config)
+    mc = mc_states(args.c_dir, sc, args.runs, args.seed)
+    res = {"host_ns": host_time(args.c_dir, mc)}
+    sets = {"mc": mc[np.random.default_rng(args.seed).choice(len(mc), min(args.callgrind_states, len(mc)), replace=False)]}
+    if args.corpus:
+        sets["fuzz_corpus"] = corpus_inputs(args.corpus)[: args.callgrind_states]
+    res["instructions"] = {k: instructions(args.c_dir, v) for k, v in sets.items() if len(v)}
+    h = res["host_ns"]
+    print(f"host, median ns per call over {h['states']} Monte Carlo states: policy {h['policy']['median']:.0f}, "
+          f"policy + RTA {h['rta_from_policy_mode']['median']:.0f} ({h['ratio_median']:.2f}x; from BACKUP mode "
+          f"{h['ratio_median_backup_mode']:.2f}x)")
+    for k, v in res["instructions"].items():
+        print(f"callgrind, {k} ({v['states']} states): instructions per call policy {v['policy']['max']}, "
+              f"policy + RTA median {v['rta_from_policy_mode']['median']} / worst "
+              f"{max(v['rta_from_policy_mode']['max'], v['rta_from_backup_mode']['max'])}")
+    res["pass"] = bool(h["ratio_median"] <= 2.0)
+    return res
+
+
 def cmd_pipeline(args: argparse.Namespace) -> dict:
     from pathlib import Path
 
@@ -273,6 +298,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="build/faults", help="folder for faults.md, faults.json, faults_modes.png")
     _add_common(p)
     p.set_defaults(func=cmd_faults)
+
+    p = sub.add_parser("rta-cost", help="cost of the generated RTA: host time vs the policy alone, instructions "
+                                        "per call (callgrind) over Monte Carlo states and a fuzz corpus")
+    p.add_argument("--c-dir", required=True, help="directory written by `rpod codegen --rta`")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG))
+    p.add_argument("--runs", type=int, default=50, help="closed-loop runs for the states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--corpus", help="a fuzz_rta corpus directory (c_runtime/fuzz/fuzz_rta.c) to count too")
+    p.add_argument("--callgrind-states", type=int, default=1000, help="states per callgrind set (default: %(default)s)")
+    _add_common(p)
+    p.set_defaults(func=cmd_rta_cost)
 
     p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
