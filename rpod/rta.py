@@ -240,7 +240,7 @@ class FilterResult:
     feasible: bool          # the returned force satisfies every (untightened) filter constraint
     changed: bool           # the policy's force broke a constraint and was replaced
     active: int             # bits of the constraints in force (applying) this step (C_*)
-    predicted: int          # bits of the constraints the policy's force would break
+    predicted: int          # bits of the (tightened) constraints the policy's force would break
 
 
 class _Sets:
@@ -353,7 +353,7 @@ def filter_force(c: RtaConstants, x, f_pol) -> FilterResult:
     active_set = (C_SPEED if exact.ball_on else 0)
     for _, _, bit in exact.hs:
         active_set |= bit
-    broken = _violations(exact, c, f_pol)
+    broken = _violations(tight, c, f_pol)  # the margins are kept: a force inside the exact sets only is moved
     if not ok:
         return FilterResult(list(f_pol), False, True, active_set, broken)
     if broken == 0 and _in_box(c, f_pol):

@@ -29,7 +29,6 @@ Cases and their parameters ([ours] unless stated):
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import struct
@@ -360,10 +359,10 @@ def run_campaign(onnx: str | Path, scenario_path: str, runs: int, seed: int, wor
               "onnx": str(onnx), "steps": steps, "cases": {}, "traces": {}}
     for ci, case in enumerate(cases):
         t0 = time.perf_counter()
-        rng = np.random.default_rng([seed, ci])
+        rng = np.random.default_rng([seed, CASES.index(case)])  # a subset of the cases draws as the full campaign
         ctrls, var, notes = [nominal], None, ""
         if case in POLICY_CASES:
-            bad = defective_onnx(Path(onnx), case, work / f"{case}.onnx", seed + ci)
+            bad = defective_onnx(Path(onnx), case, work / f"{case}.onnx", seed + CASES.index(case))
             ctrls = [CRta(_generate(bad, work / f"c_{case}", scenario_path))]
         if case == "seu":
             import shutil

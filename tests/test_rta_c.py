@@ -4,7 +4,6 @@ backup == rpod.baseline, libFuzzer + ASan/UBSan, valgrind, cppcheck, bit-identic
 
 import json
 import shutil
-import struct
 import subprocess
 
 import numpy as np
