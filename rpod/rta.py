@@ -23,16 +23,19 @@ Filter (force F in I, N; m the mass, dt the period; exact zero-order-hold transl
   error), n . F <= max_force (1 half-space).
 
 The QP  min |F - F_pol|^2  s.t. ball, half-spaces and box  is solved by Dykstra's alternating projections with
-a fixed number of sweeps (FILTER_SWEEPS), each set tightened by a small margin, followed by an exact check of
-the untightened constraints: an unverified result is never applied, the RTA switches to the backup.
+a fixed number of sweeps (FILTER_SWEEPS) onto the sets tightened by the tighten_* margins (a force already
+inside them passes unchanged), followed by an exact check of the untightened constraints: an unverified result
+is never applied, the RTA switches to the backup.
 Worst-case cost: FILTER_SWEEPS x (1 ball + 5 half-space + 1 box projections) (~40 flops and one sqrt each).
 
-Recoverable set R (where the backup is known to recover; tests/test_rta.py and `rpod faults` measure it by
-flying the backup from states of R): the speed and collision margins are >= 0, the corridor cone (extended
-beyond its range) holds out to recover_corridor_range_m, every body rate is within recover_rate_deg_s
-(recover_rate_far_deg_s beyond recover_fov_range_m), and
-while the port distance d is in [fov min range, recover_range_m] the cosine of the line-of-sight angle is at
-least cos(recover_fov_deg) out to recover_fov_range_m, then a bound relaxed linearly to -1 at recover_range_m.
+Recoverable set R (where the backup should recover): the speed and collision margins are >= 0, the corridor
+cone (extended beyond its range) holds out to recover_corridor_range_m, every body rate is within
+recover_rate_deg_s (recover_rate_far_deg_s beyond recover_fov_range_m), and while the port distance d is in
+[fov min range, recover_range_m] the cosine of the line-of-sight angle is at least cos(recover_fov_deg) out
+to recover_fov_range_m, then a bound relaxed linearly to -1 at recover_range_m. rpod.rta_validation measures
+it by flying BACKUP mode from broadly sampled states of R (not every such state recovers: see its result);
+`rpod faults` flies it from the states the policies actually hand over.
+
 The RTA predicts the next state under the command it would apply (translation exact, attitude to first
 order) and switches to the backup when that prediction leaves R.
 
