@@ -313,11 +313,13 @@ def _narrowing(model: Any, precision: str) -> dict[str, Any] | None:
 
 
 def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], prefix: str = "rpod_policy",
-             precision: str = "float") -> dict[str, Any]:
+             precision: str = "float", rta_scenario: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Compile an ONNX MLP into a self-contained C99 directory; return the manifest.
 
     A double-precision model generated as float is narrowed to binary32: the manifest's "narrowed"
     entry (None otherwise) says which tensors and how many constants round, and the header says so.
+    With rta_scenario (a scenario TOML with [constraints] and [rta]), the run-time assurance layer
+    <prefix>_rta.{h,c} is added (export/rta_codegen.py).
 
     Raises CodegenError (with the op type and node for unsupported graphs, or
     "not an ONNX model: <path>: <reason>") and then leaves no output directory behind.
@@ -336,5 +338,10 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     prov = provenance.model_provenance(path)
     files, manifest = _render(prog, io, PRECISIONS.get(precision, PRECISIONS["float"]), prefix, prov,
                               _narrowing(model, precision), fixed=precision == "int16")
+    if rta_scenario is not None:  # the run-time assurance layer next to the policy (export/rta_codegen.py)
+        from .rta_codegen import add_rta
+
+        add_rta(files, manifest, rta_scenario, prefix, PRECISIONS.get(precision, PRECISIONS["float"]).ctype,
+                GENERATOR_NAME)
     _write_atomic(Path(out_dir), files)
     return manifest

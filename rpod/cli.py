@@ -175,8 +175,9 @@ def cmd_envelope(args: argparse.Namespace) -> dict:
 def cmd_codegen(args: argparse.Namespace) -> dict:
     from rpod.export.codegen import generate
 
-    manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision)
-    print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}), Makefile, manifest.json")
+    manifest = generate(args.onnx, args.out, prefix=args.prefix, precision=args.precision, rta_scenario=args.rta)
+    rta = f", {args.prefix}_rta.h, {args.prefix}_rta.c (run-time assurance)" if args.rta else ""
+    print(f"wrote {args.out}: {args.prefix}.h, {args.prefix}.c ({args.precision}){rta}, Makefile, manifest.json")
     nar = manifest.get("narrowed")
     if nar:
         names = ", ".join(nar["names"][:4]) + (f" and {len(nar['names']) - 4} more" if len(nar["names"]) > 4 else "")
@@ -225,6 +226,57 @@ def _sil_foreign(args: argparse.Namespace) -> dict:
         print(f"rpod sil: failed checks: {'; '.join(res['failed'])}", file=sys.stderr)
     if args.out:
         print(f"report: {args.out}/report.md")
+    return res
+
+
+def cmd_faults(args: argparse.Namespace) -> dict:
+    import tempfile
+    from pathlib import Path
+
+    from rpod.sil.faults import CASES, format_table, run_campaign, write_outputs
+
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    cases = tuple(args.cases.split(",")) if args.cases else CASES
+    with tempfile.TemporaryDirectory(prefix="rpod-faults-") as tmp:
+        onnx = args.onnx
+        if onnx is None:
+            from rpod.export.onnx_export import export_policy
+
+            onnx = str(Path(tmp) / "policy.onnx")
+            export_policy(args.policy, onnx)
+            say(f"exported {args.policy} to a temporary ONNX model")
+        res = run_campaign(onnx, args.config, args.runs, args.seed, Path(tmp) / "work", cases=cases,
+                           seu_variants=args.seu_variants, log=say)
+    files = write_outputs(res, args.out)
+    print(format_table(res))
+    print(f"wrote {files['table']}, {files['json']}, {files['figure']}")
+    res = {k: v for k, v in res.items() if k != "traces"}
+    res["files"] = files
+    return res
+
+
+def cmd_rta_cost(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from rpod.config import load_scenario
+    from rpod.sil.rta_cost import corpus_inputs, host_time, instructions, mc_states
+
+    sc = load_scenario(args.config)
+    mc = mc_states(args.c_dir, sc, args.runs, args.seed)
+    res = {"host_ns": host_time(args.c_dir, mc)}
+    sets = {"mc": mc[np.random.default_rng(args.seed).choice(len(mc), min(args.callgrind_states, len(mc)), replace=False)]}
+    if args.corpus:
+        sets["fuzz_corpus"] = corpus_inputs(args.corpus)[: args.callgrind_states]
+    res["instructions"] = {k: instructions(args.c_dir, v) for k, v in sets.items() if len(v)}
+    h = res["host_ns"]
+    print(f"host, median ns per call over {h['states']} Monte Carlo states: policy {h['policy']['median']:.0f}, "
+          f"policy + RTA {h['rta_from_policy_mode']['median']:.0f} ({h['ratio_median']:.2f}x; from BACKUP mode "
+          f"{h['ratio_median_backup_mode']:.2f}x)")
+    for k, v in res["instructions"].items():
+        print(f"callgrind, {k} ({v['states']} states): instructions per call policy {v['policy']['max']}, "
+              f"policy + RTA median {v['rta_from_policy_mode']['median']} / worst "
+              f"{max(v['rta_from_policy_mode']['max'], v['rta_from_backup_mode']['max'])}")
+    res["pass"] = bool(h["ratio_median"] <= 2.0)
     return res
 
 
@@ -334,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="rpod_policy", help="C symbol prefix (default: %(default)s)")
     p.add_argument("--precision", choices=("float", "double", "int16"), default="float",
                    help="float, double, or int16 fixed point (integer arithmetic only; needs rpod.envelope)")
+    p.add_argument("--rta", metavar="SCENARIO.toml",
+                   help="add the run-time assurance layer (filter + backup, rpod.rta) for this scenario")
     _add_common(p)
     p.set_defaults(func=cmd_codegen, outputs={"out": "dir"}, inputs=("onnx",))
 
@@ -353,6 +407,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write report.md, sil.json and the figures here")
     _add_common(p)
     p.set_defaults(func=cmd_sil, outputs={"out": "dir"}, inputs=("policy", "onnx"))
+
+    p = sub.add_parser("faults", help="fault-injection campaign: policy alone, policy + run-time assurance (generated "
+                                      "C), backup alone, on defective policies, bit flips, sensor/actuator faults")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
+    p.add_argument("--onnx", help="its ONNX model (default: exported from --policy to a temp file)")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario with [constraints] and [rta]")
+    p.add_argument("--runs", type=int, default=1000, help="runs of the testing range per case (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--cases", help="comma-separated subset of the cases (default: all)")
+    p.add_argument("--seu-variants", type=int, default=20, help="bit-flip variants compiled (default: %(default)s)")
+    p.add_argument("--out", default="build/faults", help="folder for faults.md, faults.json, faults_modes.png")
+    _add_common(p)
+    p.set_defaults(func=cmd_faults, outputs={"out": "dir"}, inputs=("policy", "onnx", "config"))
+
+    p = sub.add_parser("rta-cost", help="cost of the generated RTA: host time vs the policy alone, instructions "
+                                        "per call (callgrind) over Monte Carlo states and a fuzz corpus")
+    p.add_argument("--c-dir", required=True, help="directory written by `rpod codegen --rta`")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG))
+    p.add_argument("--runs", type=int, default=50, help="closed-loop runs for the states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--corpus", help="a fuzz_rta corpus directory (c_runtime/fuzz/fuzz_rta.c) to count too")
+    p.add_argument("--callgrind-states", type=int, default=1000, help="states per callgrind set (default: %(default)s)")
+    _add_common(p)
+    p.set_defaults(func=cmd_rta_cost, inputs=("config",))
 
     p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")

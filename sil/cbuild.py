@@ -84,6 +84,11 @@ class CInfo:
     def envelope(self) -> dict | None:
         return self.manifest.get("envelope")
 
+    @property
+    def has_rta(self) -> bool:
+        """The directory holds the run-time assurance layer (`rpod codegen --rta`)."""
+        return isinstance(self.manifest.get("rta"), dict)
+
 
 @dataclass
 class BuiltModule:
@@ -210,14 +215,53 @@ def strict_compile(c_dir: str | os.PathLike) -> dict:
 def _cdef(info: CInfo) -> str:
     T = info.ctype
     P = info.prefix.upper()
-    return (f"#define {P}_N_IN ...\n#define {P}_N_OUT ...\n"
+    cdef = (f"#define {P}_N_IN ...\n#define {P}_N_OUT ...\n"
             f"int32_t {info.prefix}_step(const {T} in[{info.n_in}], {T} out[{info.n_out}]);\n"
             f"void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n);\n")
+    if info.has_rta:
+        pf = info.prefix
+        cdef += (f"typedef struct {{ int32_t mode; int32_t clean_steps; int32_t switches; int32_t stale_steps; "
+                 f"int32_t have_estimate; double estimate[13]; double last_command[6]; {T} last_input[13]; }} "
+                 f"{pf}_rta_state;\n"
+                 f"void {pf}_rta_init({pf}_rta_state *st);\n"
+                 f"void rta_batch({pf}_rta_state *states, const int64_t *idx, const {T} *in, {T} *out, int32_t *status, "
+                 f"int32_t *info, size_t n);\n"
+                 f"void backup_batch(const {T} *in, {T} *out, size_t n);\n")
+    return cdef
 
 
 def _wrapper_source(info: CInfo) -> str:
     T = info.ctype
     P = info.prefix.upper()
+    pf = info.prefix
+    rta = "" if not info.has_rta else f"""
+#include "{pf}_rta.h"
+
+/* RTA instances states[idx[i]] for the inputs in[i]; info[6 i ..] = the info fields */
+static void rta_batch({pf}_rta_state *states, const int64_t *idx, const {T} *in, {T} *out, int32_t *status,
+                      int32_t *info, size_t n)
+{{
+    size_t i;
+    for (i = 0u; i < n; ++i) {{
+        {pf}_rta_info inf;
+        status[i] = {pf}_rta_step(&states[idx[i]], in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT, &inf);
+        info[6u * i] = inf.mode;
+        info[6u * i + 1u] = inf.reason;
+        info[6u * i + 2u] = inf.active;
+        info[6u * i + 3u] = inf.predicted;
+        info[6u * i + 4u] = inf.policy_status;
+        info[6u * i + 5u] = inf.feasible;
+    }}
+}}
+
+static void backup_batch(const {T} *in, {T} *out, size_t n)
+{{
+    size_t i;
+    for (i = 0u; i < n; ++i) {{
+        {pf}_rta_backup(in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT);
+    }}
+}}
+"""
     return f"""
 /* rpod SIL harness wrapper (not flight code): batch loop over the flight entry point. */
 #include <stddef.h>
@@ -231,7 +275,7 @@ static void step_batch(const {T} *in, {T} *out, int32_t *status, size_t n)
         status[i] = {info.prefix}_step(in + i * (size_t){P}_N_IN, out + i * (size_t){P}_N_OUT);
     }}
 }}
-"""
+""" + rta
 
 
 def _run(cmd: list[str], what: str) -> None:
