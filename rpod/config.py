@@ -396,6 +396,7 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
 
     baseline = top.table_or_empty("baseline")  # keys checked by rpod.baseline
     train = top.table_or_empty("train")  # keys checked by rpod.train.config
+    top.table_or_empty("rta")  # optional; keys checked by rpod.rta (read from Scenario.table)
 
     scenario = Scenario(
         name=name,
