@@ -280,3 +280,42 @@ def _reg_optimal(sub: argparse._SubParsersAction, common: Callable) -> None:
 
 
 REGISTER.append(_reg_optimal)
+
+
+def cmd_certify(args: argparse.Namespace) -> dict:
+    from rpod.sil.cbuild import CBuildError
+    from rpod.sil.certify import certify, summary_lines
+    from rpod.sil.netread import CertifyError
+
+    if args.workers is not None and args.workers < 1:
+        raise CommandError(f"--workers must be at least 1, got {args.workers}")
+    if args.max_boxes < 1:
+        raise CommandError(f"--max-boxes must be at least 1, got {args.max_boxes}")
+    try:
+        cert = certify(args.onnx, args.c_dir, box=args.box, properties=args.property or (), workers=args.workers,
+                       ray_address=args.ray, max_leaves=args.max_boxes, samples=args.samples, seed=args.seed,
+                       log=None if args.quiet else (lambda s: print(s, flush=True)))
+    except (CertifyError, CBuildError) as exc:
+        raise CommandError(str(exc)) from None
+    print("\n".join(summary_lines(cert)))
+    print(f"wrote {args.c_dir}/certificate.json (listed in its manifest.json)")
+    return cert
+
+
+def _reg_certify(sub: argparse._SubParsersAction, common: Callable) -> None:
+    p = sub.add_parser("certify", help="sound bounds over the whole input envelope: layer bounds, C/Torch float "
+                                       "error, sensitivity, VNN-LIB properties -> certificate.json in the C dir")
+    p.add_argument("onnx", help="the ONNX model the C directory was generated from")
+    p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output)")
+    p.add_argument("--box", help='JSON {"lo": [...], "hi": [...]} (default: the model\'s rpod.envelope)')
+    p.add_argument("--property", action="append", metavar="F.vnnlib", help="VNN-LIB property (repeatable)")
+    p.add_argument("--workers", type=int, help="local processes (default: min(4, CPUs))")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the sub-boxes on a Ray cluster ('local': a local instance)")
+    p.add_argument("--max-boxes", type=int, default=1024, help="branch-and-bound budget (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=20000, help="sampled states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    common(p)
+    p.set_defaults(func=cmd_certify)
+
+
+REGISTER.append(_reg_certify)

@@ -45,7 +45,7 @@ NAV_ATTITUDE_DEG = 0.05
 # ------------------------------------------------------------------------------------------ workers
 def _per_case(net, chain, asg, lo, hi, layer_bounds, jac, ibps):
     tight = {L.vid: b for L, b in zip(chain.layers, layer_bounds)}
-    res = analyse_case(net, asg, lo, hi, tight)
+    res = analyse_case(net, asg, lo, hi, tight, chain)
     Jc, Jr = jac[-1]
     res["jac_abs"] = abs_max(Jc, Jr)
     res["jac_hi"] = Jc + Jr

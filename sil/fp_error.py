@@ -11,8 +11,9 @@ u = 2^-24; a result of magnitude <= M is rounded by at most hulp(M) = 2^(floor(l
 * dense, C: the generator's order, y = (((b + w_0 x_0) + w_1 x_1) + ...) with every product and every
   sum rounded (built with -ffp-contract=off: no FMA), bounded step by step from the interval of each
   exact partial sum b + sum_{i<=k} w_i x_i (c_runtime/rpod_mlp.h, export/codegen.py);
-* dense, Torch: order unknown (BLAS blocking, SIMD lanes, FMA), bounded for every summation order by
-  gamma_m (|b| + sum |w_i| |x_i|), gamma_m = m u / (1 - m u), m = number of non-zero terms;
+* dense, Torch: order unknown (BLAS blocking, SIMD lanes, FMA), bounded for every summation tree by
+  gamma_{m-1} max(sum of the positive terms, sum of the negative terms) + u sum |w_i x_i| (products),
+  gamma_k = k u / (1 - k u), m = number of non-zero terms (see _dense_round_t);
 * tanh, C: |tanh_C(x) - tanh(x)| <= 1.0e-7 for every float x (exhaustive, c_runtime/README.md), plus
   the propagated input error times max tanh' on the widened interval;
 * tanh, Torch: TORCH_TANH_ABS_ERR (measure_torch_tanh.py, exhaustive over |x| <= 20, with margin);
@@ -92,21 +93,33 @@ def _dense_round_c(W32: np.ndarray, b32: np.ndarray, xl, xh, e) -> np.ndarray:
 
 
 def _dense_round_t(W32: np.ndarray, b32: np.ndarray, xl, xh, e) -> np.ndarray:
-    """Order-independent rounding error bound of a float32 dot product + bias (any tree, FMA or not)."""
+    """Order-independent rounding error bound of a float32 dot product + bias (any summation tree, FMA or not).
+
+    Every internal node of the tree adds the sum of a subset of the terms, which lies in [-Nn, Pp]
+    (Pp, Nn: sums of the positive and negative parts of the terms over the box), so the m - 1 additions
+    round by at most gamma_{m-1} max(Pp, Nn) (second order included) and the products by u sum |t|."""
     X = np.maximum(np.abs(xl), np.abs(xh)) + e
     m = (W32 != 0).sum(0) + (b32 != 0)                              # terms per output
-    gamma = m * U / (1 - m * U)
+    g1 = np.maximum(m - 1, 0) * U / (1 - m * U)
+    xl_w, xh_w = (xl - e)[:, :, None] * W32[None], (xh + e)[:, :, None] * W32[None]
+    t_hi, t_lo = np.maximum(xl_w, xh_w), np.minimum(xl_w, xh_w)
+    Pp = np.maximum(t_hi, 0).sum(1) + np.maximum(b32, 0)[None, :]
+    Nn = np.maximum(-t_lo, 0).sum(1) + np.maximum(-b32, 0)[None, :]
     S = X @ np.abs(W32) + np.abs(b32)[None, :]
-    return gamma[None, :] * S + (m[None, :] + 1) * ETA_T * 2
+    prod = U * S
+    return g1[None, :] * (1 + m * U / (1 - m * U))[None, :] * (np.maximum(Pp, Nn) * (1 + U) + prod) + prod \
+        + (m[None, :] + 1) * ETA_T * 2
 
 
 def analyse_case(net: Net, asg: dict[int, np.ndarray], box_lo: np.ndarray, box_hi: np.ndarray,
-                 tight: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+                 tight: dict[int, tuple[np.ndarray, np.ndarray]], chain=None) -> dict[str, np.ndarray]:
     """Error bounds on a batch of b boxes for one case (comparison outcomes `asg`).
 
     tight: vid -> ([b, n], [b, n]) bounds of N from bounds.chain_bounds (intersected with IBP here).
     Returns eC, eT, eCT of the output [b, n_out], the comparison slab half-widths
-    ("slab_C", "slab_T" [b, n_cmp]), and the largest |value| + eC over all values ("max_abs")."""
+    ("slab_C", "slab_T" [b, n_cmp]), and the largest |value| + eC over all values ("max_abs").
+    With the case's `chain` (bounds.chain_for_case), eC and eT are the smaller of the forward bound and
+    the Jacobian-weighted bound (jacobian_weighted)."""
     b = box_lo.shape[0]
     iv: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (box_lo, box_hi)}
     z = np.zeros_like(box_lo)
@@ -114,6 +127,7 @@ def analyse_case(net: Net, asg: dict[int, np.ndarray], box_lo: np.ndarray, box_h
     boolv: dict[int, np.ndarray] = {}
     slab_c, slab_t = [], []
     max_abs = np.zeros(b)
+    local: dict[int, tuple] = {}  # elementwise nonlinear ops: the implementation's own error (C, Torch)
 
     def get(a, n):
         if a[0] == "const":
@@ -160,6 +174,7 @@ def analyse_case(net: Net, asg: dict[int, np.ndarray], box_lo: np.ndarray, box_h
             if fn in ("tanh", "sigmoid"):
                 tc, tt = (C_TANH_ABS_ERR, TORCH_TANH_ABS_ERR) if fn == "tanh" else (C_SIGMOID_ABS_ERR, TORCH_SIGMOID_ABS_ERR)
                 emax = np.maximum(ec, et)
+                local[op.out] = (tc, tt)
                 new = (_dmax(fn, xl - ec, xh + ec) * ec + tc, _dmax(fn, xl - et, xh + et) * et + tt,
                        _dmax(fn, xl - emax, xh + emax) * ect + tc + tt)
             elif fn in ("relu", "clip"):
@@ -170,14 +185,17 @@ def analyse_case(net: Net, asg: dict[int, np.ndarray], box_lo: np.ndarray, box_h
                     # saturated on the whole widened interval: the output is the (same) constant
                     emax = np.maximum(ec, et)
                     sat = lambda e: (xh + e < op.attrs["lo"]) | (xl - e > op.attrs["hi"])  # noqa: E731
+                    local[op.out] = (rep, rep)
                     new = (np.where(sat(ec), 0.0, ec) + rep, np.where(sat(et), 0.0, et) + rep,
                            np.where(sat(emax), 0.0, ect))
                 else:
+                    local[op.out] = (0.0, 0.0)
                     new = (ec, et, ect)
             else:  # leaky relu: alpha * x rounded on the negative side
                 a = op.attrs["alpha"]
                 rr = hulp(abs(a) * (np.maximum(np.abs(xl), np.abs(xh)) + np.maximum(ec, et))) + _f32_err(np.array(a))
                 L = max(abs(a), 1.0)
+                local[op.out] = (rr, rr)
                 new = (L * ec + rr, L * et + rr, L * ect + np.where(ect > 0, 2 * rr, 0.0))
         elif k == "neg":
             xl, xh, ec, et, ect = get(op.args[0], n)
@@ -204,7 +222,52 @@ def analyse_case(net: Net, asg: dict[int, np.ndarray], box_lo: np.ndarray, box_h
     if slab_c:
         out["slab_C"] = np.stack(slab_c, 1)
         out["slab_T"] = np.stack(slab_t, 1)
+    if chain is not None:
+        jc, jt = jacobian_weighted(chain, iv, err, local)
+        out["eC_forward"], out["eT_forward"] = ec, et
+        out["eC"], out["eT"] = np.minimum(ec, jc), np.minimum(et, jt)
+        out["eCT"] = np.minimum(ect, out["eC"] + out["eT"])
     return out
+
+
+def jacobian_weighted(chain, iv: dict, err: dict, local: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Output error as a sum over error sites weighted by certified downstream Jacobians.
+
+    With N's layer values v_k and the code's v^_k, v^_{k+1} = F_k(v^_k) + rho_k, the output error
+    telescopes to sum_k [Phi_{k+1}(F_k(v^_k) + rho_k) - Phi_{k+1}(F_k(v^_k))], Phi_{k+1} the exact map
+    from layer k+1 to the output; by the (Clarke) mean value theorem each term is bounded by
+    |J_{Phi_{k+1}}| |rho_k| with the interval Jacobian taken over the layer bounds widened by the forward
+    error bounds (where both arguments lie).  rho_k: the implementation error of an elementwise function
+    (`local`), or, for an affine layer (one dense op or a group of elementwise affine ops), what the
+    forward bound adds beyond |M| e_in.  Returns (C, Torch) bounds [b, n_out]."""
+    from rpod.sil.jacobian import deriv_range
+
+    layers = chain.layers
+    res = []
+    for w in (0, 1):  # 0: C, 1: Torch
+        vin = [0] + [L.vid for L in layers[:-1]]
+        b = iv[0][0].shape[0]
+        n_out = layers[-1].M.shape[0] if layers[-1].kind == "affine" else iv[layers[-1].vid][0].shape[1]
+        Pc = np.broadcast_to(np.eye(n_out), (b, n_out, n_out)).copy()
+        Pr = np.zeros_like(Pc)
+        total = np.zeros((b, n_out))
+        for k in range(len(layers) - 1, -1, -1):
+            L = layers[k]
+            e_out, e_in = err[L.vid][w], err[vin[k]][w]
+            if L.kind == "affine":
+                rho = np.maximum(e_out - e_in @ np.abs(L.M).T, 0.0) * (1 + 1e-12) + 1e-300
+            else:
+                rho = np.broadcast_to(np.asarray(local[L.vid][w], dtype=np.float64), e_out.shape)
+            total = total + ((np.abs(Pc) + Pr) @ rho[:, :, None])[..., 0]
+            if L.kind == "affine":
+                Pc, Pr = Pc @ L.M, Pr @ np.abs(L.M)
+            else:
+                xl, xh = iv[vin[k]]
+                dl, dh = deriv_range(L.attrs, xl - e_in, xh + e_in)
+                dc, dr = ((dl + dh) / 2)[:, None, :], ((dh - dl) / 2)[:, None, :]
+                Pc, Pr = Pc * dc, np.abs(Pc) * dr + Pr * np.abs(dc) + Pr * dr
+        res.append(total * (1 + 1e-9))
+    return res[0], res[1]
 
 
 def _act_range(attrs, l, h):
