@@ -58,6 +58,10 @@ def _work(task):
     return B.analyse_leaves(net, lo, hi, method, per_case=_per_case if full else None, objective=objective)
 
 
+def _ray_work(net, lo, hi, method, full, objective):
+    return _work((net, lo, hi, method, full, objective))  # top-level arguments: Ray resolves the net's ObjectRef
+
+
 class Runner:
     """Evaluates chunks of leaves: serially, on local processes, or on Ray."""
 
@@ -79,7 +83,7 @@ class Runner:
                 ray.init(address=None if self.ray_address in ("local", "auto-local") else self.ray_address,
                          include_dashboard=False, log_to_driver=False, configure_logging=False)
             self._ray = ray
-            self._remote = ray.remote(_work)
+            self._remote = ray.remote(_ray_work)
             self._net_ref = ray.put(self.net)
         elif self.backend == "processes":
             import multiprocessing as mp
@@ -93,7 +97,7 @@ class Runner:
 
     def evaluate(self, chunks, method="crown", full=False, objective=None) -> list[B.LeafBounds]:
         if self.backend == "ray":
-            futs = [self._remote.remote((self._net_ref, lo, hi, method, full, objective)) for lo, hi in chunks]
+            futs = [self._remote.remote(self._net_ref, lo, hi, method, full, objective) for lo, hi in chunks]
             return self._ray.get(futs)
         tasks = [(self.net, lo, hi, method, full, objective) for lo, hi in chunks]
         if self._pool is not None:

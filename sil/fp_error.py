@@ -40,8 +40,9 @@ ETA_C = 2.0 ** -150          # gradual underflow: |error| of a product below the
 ETA_T = 2.0 ** -126          # Torch: allow flush-to-zero
 C_TANH_ABS_ERR = 1.0e-7      # c_runtime/README.md: 9.93e-8 max over every finite float (exhaustive)
 C_SIGMOID_ABS_ERR = 1.0e-7   # 7.94e-8 measured in the same run
-# Torch 2.13.0 CPU tanh (Sleef u10 vectorised kernel): measured by measure_torch_tanh.py; set with a
-# factor-2 margin over the measured maximum absolute error.  See that module.
+# Torch 2.13.0 CPU tanh: measured by measure_torch_tanh.py over all 2.2e9 floats with |x| <= 20 on the AVX512
+# kernel: max 3.21e-8 absolute, 0.57 ulp (one-element tensors, sampled: 2.99e-8).  The bound used is 4 ulp of
+# a value in [0.5, 1) (2.4e-7), 7x the measurement, to cover the other kernels (Sleef u10 documents 1 ulp).
 TORCH_TANH_ABS_ERR = 2.4e-7
 TORCH_SIGMOID_ABS_ERR = 4.8e-7
 FLT_MAX = float(np.finfo(np.float32).max)

@@ -33,3 +33,17 @@ def small_c_dir(small_policy, tmp_path_factory):
     export_policy(small_policy, onnx_path, n_verify=512)
     generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
     return onnx_path, root / "c"
+
+
+@pytest.fixture(scope="session")
+def apollo_c_dir(tmp_path_factory):
+    """The shipped policy exported to ONNX and generated to C (float), for the certify tests."""
+    from rpod.cli import DEFAULT_POLICY
+    from rpod.export.codegen import generate
+    from rpod.export.onnx_export import export_policy
+
+    root = tmp_path_factory.mktemp("apollo_cert")
+    onnx_path = root / "policy.onnx"
+    export_policy(DEFAULT_POLICY, onnx_path, n_verify=256)
+    generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
+    return onnx_path, root / "c"
