@@ -304,19 +304,7 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
         fp[f"{key}_certified_over_sampled"] = (cert / np.maximum(s, 1e-300)).tolist()
 
     # ---- sensitivity
-    J = ex["jac_abs"].max(0)
-    sens = {"jacobian_abs_max": J.tolist(), "jacobian_lo": (-ex["jac_neglo"].max(0)).tolist(),
-            "jacobian_hi": ex["jac_hi"].max(0).tolist()}
-    nav = _nav_perturbation(net)
-    if nav is not None:
-        d = J @ nav["per_axis"]
-        if nav["quaternion"]:
-            d = d + np.linalg.norm(J[:, nav["quaternion"]], axis=1) * nav["quaternion_step"]
-        sens["navigation_errors"] = {"position_m": NAV_ERRORS["m"], "velocity_m_s": NAV_ERRORS["m/s"],
-                                     "attitude_deg": NAV_ATTITUDE_DEG, "rate_deg_s": 0.005,
-                                     "quaternion_step_l2": nav["quaternion_step"]}
-        sens["worst_action_change"] = d.tolist()
-        sens["worst_action_change_over_limit"] = (d / limits).tolist()
+    sens = _sensitivity(net, ex)
 
     cert = {
         "format": FORMAT,
@@ -350,6 +338,25 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
     if json_path:
         write_text_atomic(json_path, text)
     return cert
+
+
+def _sensitivity(net: Net, ex: dict) -> dict:
+    """Certified Jacobian bounds (max over sub-boxes) and the worst action change under navigation errors."""
+    limits = net.limits if net.limits is not None else np.ones(net.n_out)
+    J = ex["jac_abs"].max(0)
+    sens = {"jacobian_abs_max": J.tolist(), "jacobian_lo": (-ex["jac_neglo"].max(0)).tolist(),
+            "jacobian_hi": ex["jac_hi"].max(0).tolist()}
+    nav = _nav_perturbation(net)
+    if nav is not None:
+        d = J @ nav["per_axis"]
+        if nav["quaternion"]:
+            d = d + np.linalg.norm(J[:, nav["quaternion"]], axis=1) * nav["quaternion_step"]
+        sens["navigation_errors"] = {"position_m": NAV_ERRORS["m"], "velocity_m_s": NAV_ERRORS["m/s"],
+                                     "attitude_deg": NAV_ATTITUDE_DEG, "rate_deg_s": 0.005,
+                                     "quaternion_step_l2": nav["quaternion_step"]}
+        sens["worst_action_change"] = d.tolist()
+        sens["worst_action_change_over_limit"] = (d / limits).tolist()
+    return sens
 
 
 def _check_slack(net: Net, final: B.LeafBounds) -> None:
@@ -413,6 +420,7 @@ def _check_property(spec: Spec, net: Net, run: Runner, tn64, cdir: Path | None, 
             owner.append(j)
     Cm, dv, owner = np.array(rows), np.array(ds), np.array(owner)
     n_leaves, verdict, cex = 0, "proved", None
+    closed_lo, closed_hi = [], []
     for bi, (blo, bhi) in enumerate(spec.boxes):
         blo, bhi = check_box(blo, bhi, net, f"property {spec.name}")
         cex = _search_counterexample(spec, net, tn64, blo, bhi, cdir, seed)
@@ -423,11 +431,13 @@ def _check_property(spec: Spec, net: Net, run: Runner, tn64, cdir: Path | None, 
         while True:
             chunks = [(leaves_lo[i:i + B.CHUNK], leaves_hi[i:i + B.CHUNK]) for i in range(0, len(leaves_lo), B.CHUNK)]
             res = B._concat(run.evaluate(chunks, objective=Cm))
-            infeasible = res.extra["objective_lo"] > dv[None, :] + 0.0   # c . y > d on the whole leaf
+            infeasible = res.extra["objective_lo"] > dv[None, :]   # c . y > d on the whole leaf
             closed = np.ones(len(leaves_lo), dtype=bool)
             for j in range(len(spec.disjuncts)):
                 closed &= infeasible[:, owner == j].any(1)
             n_leaves += int(closed.sum())
+            closed_lo.append(leaves_lo[closed])
+            closed_hi.append(leaves_hi[closed])
             open_idx = np.flatnonzero(~closed)
             if len(open_idx) == 0:
                 break
@@ -443,9 +453,18 @@ def _check_property(spec: Spec, net: Net, run: Runner, tn64, cdir: Path | None, 
             leaves_lo, leaves_hi = np.array(new_lo), np.array(new_hi)
         if verdict == "unknown":
             break
+    sens = None
+    if verdict == "proved":  # certified sensitivity on the property's (small) input region, from its sub-boxes
+        plo, phi = np.concatenate(closed_lo), np.concatenate(closed_hi)
+        chunks = [(plo[i:i + B.CHUNK], phi[i:i + B.CHUNK]) for i in range(0, len(plo), B.CHUNK)]
+        full = B._concat(run.evaluate(chunks, full=True))
+        sens = _sensitivity(net, full.extra)
     say(f"property {spec.name}: {verdict} ({n_leaves} sub-boxes)")
     out = {"name": spec.name, "sha256": hashlib.sha256(spec.text.encode()).hexdigest(), "verdict": verdict,
            "sub_boxes": n_leaves, "input_boxes": len(spec.boxes), "disjuncts": len(spec.disjuncts)}
+    if sens is not None:
+        out["sensitivity"] = sens
+        out["C_minus_Torch"] = full.extra["eCT"].max(0).tolist()
     if cex is not None:
         out["counterexample"] = cex
     return out
@@ -516,4 +535,10 @@ def summary_lines(cert: dict) -> list[str]:
                 cert["sensitivity"]["worst_action_change_over_limit"])))
     for p in cert["properties"]:
         lines.append(f"property {p['name']}: {p['verdict']} ({p['sub_boxes']} sub-boxes)")
+        s = p.get("sensitivity", {})
+        if "worst_action_change" in s:
+            lines.append(f"  on its input box: certified |C-Torch| {max(p['C_minus_Torch']):.3g}; worst-case action "
+                         "change under navigation errors: " + ", ".join(
+                             f"{n} {d:.3g} ({r * 100:.2g} %)" for n, d, r in zip(
+                                 cert["model"]["outputs"], s["worst_action_change"], s["worst_action_change_over_limit"])))
     return lines

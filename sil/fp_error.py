@@ -223,7 +223,7 @@ def analyse_case(net: Net, asg: dict[int, np.ndarray], box_lo: np.ndarray, box_h
     if slab_c:
         out["slab_C"] = np.stack(slab_c, 1)
         out["slab_T"] = np.stack(slab_t, 1)
-    if chain is not None:
+    if chain is not None and all(L.vid in local for L in chain.layers if L.kind == "elem"):
         jc, jt = jacobian_weighted(chain, iv, err, local)
         out["eC_forward"], out["eT_forward"] = ec, et
         out["eC"], out["eT"] = np.minimum(ec, jc), np.minimum(et, jt)

@@ -139,3 +139,14 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, apollo_c
         err = capsys.readouterr().err.strip()
         assert err.startswith("rpod certify: error:") and msg in err and "\n" not in err, err
         assert not (c_dir / "certificate.json").exists()
+
+
+def test_certificate_does_not_depend_on_the_worker_count(tmp_path):
+    from rpod.sil.certify import certify
+
+    onnx_path, c_dir = _tiny_model(tmp_path)
+    a = certify(onnx_path, c_dir, workers=1, max_leaves=80, samples=1000)
+    b = certify(onnx_path, c_dir, workers=2, max_leaves=80, samples=1000)
+    assert a["run"]["workers"] == 1 and b["run"]["workers"] == 2 and a["sub_boxes"] > 32
+    a.pop("run"), b.pop("run")
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
