@@ -305,6 +305,10 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
 
     # ---- sensitivity
     sens = _sensitivity(net, ex)
+    if "worst_action_change" in sens:
+        sampled_nav = _sampled_nav_change(net, tn64, XA[: min(len(XA), 4000)], lo, hi, np.random.default_rng(seed + 5))
+        sens["sampled_worst_action_change"] = sampled_nav.tolist()
+        sens["certified_over_sampled"] = (np.asarray(sens["worst_action_change"]) / np.maximum(sampled_nav, 1e-300)).tolist()
 
     cert = {
         "format": FORMAT,
@@ -357,6 +361,34 @@ def _sensitivity(net: Net, ex: dict) -> dict:
         sens["worst_action_change"] = d.tolist()
         sens["worst_action_change_over_limit"] = (d / limits).tolist()
     return sens
+
+
+def _sampled_nav_change(net: Net, tn64, X: np.ndarray, lo, hi, rng) -> np.ndarray:
+    """Largest |N(x + d) - N(x)| over sampled x and navigation errors d (per-axis extremes, the attitude
+    rotated by NAV_ATTITUDE_DEG about a random axis), both points in the box and in one hemisphere."""
+    nav = _nav_perturbation(net)
+    X = X.astype(np.float64)
+    worst = np.zeros(net.n_out)
+    for _ in range(4):
+        d = nav["per_axis"] * np.where(rng.random(X.shape) < 0.5, -1.0, 1.0)
+        Y = X + d
+        qi = nav["quaternion"]
+        if len(qi) == 4:
+            ax = rng.normal(size=(len(X), 3))
+            ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+            h = math.radians(NAV_ATTITUDE_DEG) / 2
+            dw, dv = math.cos(h), math.sin(h) * ax
+            w, v = X[:, qi[0]], X[:, qi[1:]]
+            Y[:, qi[0]] = w * dw - (v * dv).sum(1)
+            Y[:, qi[1:]] = w[:, None] * dv + dw * v + np.cross(v, dv)
+        ok = np.all((Y >= lo) & (Y <= hi), axis=1)
+        cmp_ops = [op for op in net.ops if op.kind == "compare"]
+        if cmp_ops:
+            a = [tn64.numpy(Z, upto=cmp_ops[0].args[0][1]) for Z in (X, Y)]
+            ok &= np.all(np.sign(a[0]) == np.sign(a[1]), axis=1)
+        if ok.any():
+            worst = np.maximum(worst, np.abs(tn64.numpy(Y[ok]) - tn64.numpy(X[ok])).max(0))
+    return worst
 
 
 def _check_slack(net: Net, final: B.LeafBounds) -> None:
@@ -533,6 +565,9 @@ def summary_lines(cert: dict) -> list[str]:
             f"{n} {d:.3g} ({r * 100:.2g} % of limit)" for n, d, r in zip(
                 cert["model"]["outputs"], cert["sensitivity"]["worst_action_change"],
                 cert["sensitivity"]["worst_action_change_over_limit"])))
+        if "sampled_worst_action_change" in cert["sensitivity"]:
+            lines.append("  sampled worst case: " + ", ".join(
+                f"{n} {d:.3g}" for n, d in zip(cert["model"]["outputs"], cert["sensitivity"]["sampled_worst_action_change"])))
     for p in cert["properties"]:
         lines.append(f"property {p['name']}: {p['verdict']} ({p['sub_boxes']} sub-boxes)")
         s = p.get("sensitivity", {})
