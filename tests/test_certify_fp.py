@@ -112,3 +112,24 @@ def test_apollo_pointwise_bounds_hold_for_c_torch_and_n(apollo_c_dir):
     ect = np.abs(yc.astype(np.float64) - yt)[far]
     assert np.all(ec <= r.extra["eC"][far]) and np.all(et <= r.extra["eT"][far]) and np.all(ect <= r.extra["eCT"][far])
     assert np.all(st == 0)
+
+
+def test_the_c_sums_in_the_order_the_certificate_assumes(tmp_path):
+    """The C dense layer is bit-identical to a float32 emulation of b + w_0 x_0 + w_1 x_1 + ... in sequence
+    with every product and sum rounded (the order fp_error._dense_round_c bounds), and not to other orders."""
+    rng = np.random.default_rng(9)
+    W = rng.normal(size=(3, 11)) * np.array([1e4, 1, 1e-4, 1, 1e4, 1, 1, 1e-4, 1, 1e4, 1])
+    b = rng.normal(size=3)
+    onnx_path = mlp_onnx(tmp_path / "order.onnx", [(W, b)])
+    c = _c_dir(tmp_path, onnx_path)
+    X = (rng.normal(size=(5000, 11)) * 10).astype(np.float32)
+    yc = c.run(X)[0]
+    W32, b32 = W.astype(np.float32), b.astype(np.float32)
+    acc = np.broadcast_to(b32, (len(X), 3)).copy()
+    for i in range(11):
+        acc = (acc + (W32[:, i][None, :] * X[:, i:i + 1]).astype(np.float32)).astype(np.float32)
+    assert np.array_equal(yc, acc)
+    rev = np.broadcast_to(b32, (len(X), 3)).copy()
+    for i in reversed(range(11)):
+        rev = (rev + (W32[:, i][None, :] * X[:, i:i + 1]).astype(np.float32)).astype(np.float32)
+    assert not np.array_equal(yc, rev)  # the test can tell orders apart
