@@ -72,7 +72,11 @@ def test_shipped_properties_are_proved(apollo_c_dir):
 
 
 def test_planted_wrong_weight_turns_a_proof_into_a_confirmed_counterexample(apollo_c_dir, tmp_path):
-    onnx_path, _ = apollo_c_dir
+    onnx_path, c_dir = apollo_c_dir
+    net0 = read_net(onnx_path)
+    with Runner(net0, 1) as run:
+        before = _check_property(_braking(net0), net0, run, TorchNet(net0, torch.float64), c_dir, 512, 0, lambda s: None)
+    assert before["verdict"] == "proved" and "counterexample" not in before
     m = onnx.load(str(onnx_path))
     last = [t for t in m.graph.initializer if t.name.endswith("bias")][-1]   # the output layer's bias
     b = numpy_helper.to_array(last).copy()
