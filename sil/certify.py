@@ -72,6 +72,20 @@ def _work(task):
     return B.analyse_leaves(net, lo, hi, method, per_case=_per_case if full else None, objective=objective)
 
 
+def _check_reachable(address: str) -> None:
+    """Fail fast (Ray itself retries for minutes) when a host:port Ray address does not answer."""
+    import re
+    import socket
+
+    m = re.fullmatch(r"(?:ray://)?\[?([^\]]+?)\]?:(\d+)", address)
+    if m is None:
+        return  # "local", "auto", ...: Ray resolves these itself
+    try:
+        socket.create_connection((m.group(1), int(m.group(2))), timeout=3.0).close()
+    except OSError as exc:
+        raise CertifyError(f"cannot reach the Ray cluster at {address}: {exc.strerror or exc}") from None
+
+
 def _ray_work(net, lo, hi, method, full, objective):
     return _work((net, lo, hi, method, full, objective))  # top-level arguments: Ray resolves the net's ObjectRef
 
@@ -94,6 +108,7 @@ class Runner:
             except ImportError:
                 raise CertifyError("--ray needs Ray: pip install 'rpod[ray]'") from None
             if not ray.is_initialized():
+                _check_reachable(self.ray_address)
                 try:
                     ray.init(address=None if self.ray_address == "local" else self.ray_address,
                              include_dashboard=False, log_to_driver=False, configure_logging=False)

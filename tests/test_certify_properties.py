@@ -154,3 +154,12 @@ def test_certificate_does_not_depend_on_the_worker_count(tmp_path):
     assert a["run"]["workers"] == 1 and b["run"]["workers"] == 2 and a["sub_boxes"] > 32
     a.pop("run"), b.pop("run")
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def test_cli_unreachable_ray_cluster_is_a_one_line_error(tmp_path, capsys):
+    pytest.importorskip("ray")
+    onnx_path, c_dir = _tiny_model(tmp_path)
+    assert main(["certify", str(onnx_path), "--c-dir", str(c_dir), "--ray", "127.0.0.1:1", "--samples", "200"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rpod certify: error: cannot reach the Ray cluster at 127.0.0.1:1") and "\n" not in err
+    assert not (c_dir / "certificate.json").exists()
