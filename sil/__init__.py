@@ -6,7 +6,7 @@ against the 1 ms budget, and a report with plots (`rpod sil`, `rpod pipeline`).
 
 Modules: cbuild (cffi build + cache), controllers (Torch / ONNX Runtime / C adapters), equivalence
 (open and closed loop), latency, report, run (run_sil).  `rpod certify`: certify (certificate.json),
-netread (ONNX -> op list), bounds (IBP, CROWN, branch-and-bound), fp_error (float32 error of C and Torch),
+netread (ONNX -> op list), bounds (IBP, CROWN), bnb (branch-and-bound over input splits), fp_error (float32 error of C and Torch),
 jacobian (sensitivity), vnnlib (properties), torchnet (Torch execution, gradient attacks),
 measure_torch_tanh (the Torch tanh error measurement).
 """

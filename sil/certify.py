@@ -43,6 +43,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from rpod.fileio import write_text_atomic
+from rpod.sil import bnb
 from rpod.sil import bounds as B
 from rpod.sil.fp_error import FLT_MAX, analyse_case
 from rpod.sil.jacobian import abs_max, quaternion_step
@@ -69,7 +70,7 @@ def _per_case(net, chain, asg, lo, hi, layer_bounds, jac, ibps):
 
 def _work(task):
     net, lo, hi, method, full, objective = task
-    return B.analyse_leaves(net, lo, hi, method, per_case=_per_case if full else None, objective=objective)
+    return bnb.analyse_leaves(net, lo, hi, method, per_case=_per_case if full else None, objective=objective)
 
 
 def _check_reachable(address: str) -> None:
@@ -128,7 +129,7 @@ class Runner:
         if self._pool is not None:
             self._pool.shutdown()
 
-    def evaluate(self, chunks, method="crown", full=False, objective=None) -> list[B.LeafBounds]:
+    def evaluate(self, chunks, method="crown", full=False, objective=None) -> list[bnb.LeafBounds]:
         if self.backend == "ray":
             futs = [self._remote.remote(self._net_ref, lo, hi, method, full, objective) for lo, hi in chunks]
             return self._ray.get(futs)
@@ -258,7 +259,7 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
     torch.set_num_threads(1)
     tn32, tn64 = TorchNet(net, torch.float32), TorchNet(net, torch.float64)
     rng = np.random.default_rng(seed)
-    ovid = B.objective_vid(net)
+    ovid = bnb.objective_vid(net)
 
     # ---- sampled and attacked extremes of every dense output (the layer bounds' tightness reference)
     say(f"sampling {samples} states and running projected gradient ascent on every pre-activation")
@@ -279,14 +280,14 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
     with Runner(net, workers, ray_address) as run:
         # ---- whole-box IBP and CROWN, then branch-and-bound
         say(f"bounds on the whole box ({run.backend}, {run.workers} worker(s))")
-        ibp = B.analyse_leaves(net, lo[None], hi[None], "ibp")
-        crown = B.analyse_leaves(net, lo[None], hi[None], "crown")
-        bnb = B.branch_and_bound(net, lo, hi, lambda ch: run.evaluate(ch), max_leaves=max_leaves,
+        ibp = bnb.analyse_leaves(net, lo[None], hi[None], "ibp")
+        crown = bnb.analyse_leaves(net, lo[None], hi[None], "crown")
+        refined = bnb.branch_and_bound(net, lo, hi, lambda ch: run.evaluate(ch), max_leaves=max_leaves,
                                  targets=samp[ovid], log=say)
-        leaves_lo, leaves_hi = bnb["lo"], bnb["hi"]
+        leaves_lo, leaves_hi = refined["lo"], refined["hi"]
         say(f"floating-point error and Jacobian bounds on {len(leaves_lo)} sub-boxes")
-        chunks = [(leaves_lo[i:i + B.CHUNK], leaves_hi[i:i + B.CHUNK]) for i in range(0, len(leaves_lo), B.CHUNK)]
-        final = B._concat(run.evaluate(chunks, full=True))
+        chunks = [(leaves_lo[i:i + bnb.CHUNK], leaves_hi[i:i + bnb.CHUNK]) for i in range(0, len(leaves_lo), bnb.CHUNK)]
+        final = bnb._concat(run.evaluate(chunks, full=True))
         props = [_check_property(s, net, run, tn64, cdir if check_c else None, property_leaves, seed, say) for s in specs]
         backend, n_workers = run.backend, run.workers
 
@@ -361,7 +362,7 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
             "samples": int(len(XA)), "seed": seed,
         },
         "sub_boxes": int(len(leaves_lo)),
-        "bnb_history": bnb["history"],
+        "bnb_history": refined["history"],
         "layer_bounds": layers,
         "floating_point": fp,
         "sensitivity": sens,
@@ -424,7 +425,7 @@ def _sampled_nav_change(net: Net, tn64, X: np.ndarray, lo, hi, rng) -> np.ndarra
     return worst
 
 
-def _check_slack(net: Net, final: B.LeafBounds) -> None:
+def _check_slack(net: Net, final: bnb.LeafBounds) -> None:
     """The case split decided comparisons with a slack; it must cover the float error of the operands."""
     # the slack used by bounds.ibp_all is >= 1e-5 (1 + |a| + |b| + magnitude); compare with the slabs
     worst = max(float(final.extra["slab_C"].max()), float(final.extra["slab_T"].max()))
@@ -494,8 +495,8 @@ def _check_property(spec: Spec, net: Net, run: Runner, tn64, cdir: Path | None, 
             break
         leaves_lo, leaves_hi = blo[None], bhi[None]
         while True:
-            chunks = [(leaves_lo[i:i + B.CHUNK], leaves_hi[i:i + B.CHUNK]) for i in range(0, len(leaves_lo), B.CHUNK)]
-            res = B._concat(run.evaluate(chunks, objective=Cm))
+            chunks = [(leaves_lo[i:i + bnb.CHUNK], leaves_hi[i:i + bnb.CHUNK]) for i in range(0, len(leaves_lo), bnb.CHUNK)]
+            res = bnb._concat(run.evaluate(chunks, objective=Cm))
             infeasible = res.extra["objective_lo"] > dv[None, :]   # c . y > d on the whole leaf
             closed = np.ones(len(leaves_lo), dtype=bool)
             for j in range(len(spec.disjuncts)):
@@ -512,7 +513,7 @@ def _check_property(spec: Spec, net: Net, run: Runner, tn64, cdir: Path | None, 
                 break
             new_lo, new_hi = [], []
             for i in open_idx:
-                a, b_, c, d = B.split(leaves_lo[i], leaves_hi[i], res.score[i])
+                a, b_, c, d = bnb.split(leaves_lo[i], leaves_hi[i], res.score[i])
                 new_lo += [a, c]
                 new_hi += [b_, d]
             leaves_lo, leaves_hi = np.array(new_lo), np.array(new_hi)
@@ -521,8 +522,8 @@ def _check_property(spec: Spec, net: Net, run: Runner, tn64, cdir: Path | None, 
     sens = None
     if verdict == "proved":  # certified sensitivity on the property's (small) input region, from its sub-boxes
         plo, phi = np.concatenate(closed_lo), np.concatenate(closed_hi)
-        chunks = [(plo[i:i + B.CHUNK], phi[i:i + B.CHUNK]) for i in range(0, len(plo), B.CHUNK)]
-        full = B._concat(run.evaluate(chunks, full=True))
+        chunks = [(plo[i:i + bnb.CHUNK], phi[i:i + bnb.CHUNK]) for i in range(0, len(plo), bnb.CHUNK)]
+        full = bnb._concat(run.evaluate(chunks, full=True))
         sens = _sensitivity(net, full.extra)
     say(f"property {spec.name}: {verdict} ({n_leaves} sub-boxes)")
     out = {"name": spec.name, "sha256": hashlib.sha256(spec.text.encode()).hexdigest(), "verdict": verdict,

@@ -12,7 +12,7 @@ import torch
 from scipy.optimize import linprog
 
 from certify_nets import mlp_onnx, random_weights
-from rpod.sil import bounds as B
+from rpod.sil import bnb
 from rpod.sil.certify import Runner
 from rpod.sil.netread import evaluate, read_net
 from rpod.sil.torchnet import TorchNet, pgd
@@ -46,7 +46,7 @@ def _exact_relu_extremes(weights, lo, hi):
 
 
 def _serial(net):
-    return lambda chunks: [B.analyse_leaves(net, lo, hi) for lo, hi in chunks]
+    return lambda chunks: [bnb.analyse_leaves(net, lo, hi) for lo, hi in chunks]
 
 
 def test_tiny_relu_net_bounds_contain_the_exact_lp_answer(tmp_path):
@@ -58,15 +58,15 @@ def test_tiny_relu_net_bounds_contain_the_exact_lp_answer(tmp_path):
     g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 301), np.linspace(lo[1], hi[1], 301)), -1).reshape(-1, 2)
     y = evaluate(net, g)[:, 0]
     assert ex_lo <= y.min() + 1e-9 and y.max() <= ex_hi + 1e-9  # the LP is exact, the grid only samples
-    ibp = B.analyse_leaves(net, lo[None], hi[None], "ibp").obj
-    crown = B.analyse_leaves(net, lo[None], hi[None], "crown").obj
-    bnb = B.branch_and_bound(net, lo, hi, _serial(net), max_leaves=256)["result"].obj
-    for name, (l, h) in (("ibp", ibp), ("crown", crown), ("bnb", (bnb[0].min(0), bnb[1].max(0)))):
+    ibp = bnb.analyse_leaves(net, lo[None], hi[None], "ibp").obj
+    crown = bnb.analyse_leaves(net, lo[None], hi[None], "crown").obj
+    refined = bnb.branch_and_bound(net, lo, hi, _serial(net), max_leaves=256)["result"].obj
+    for name, (l, h) in (("ibp", ibp), ("crown", crown), ("bnb", (refined[0].min(0), refined[1].max(0)))):
         assert float(np.min(l)) <= ex_lo + 1e-9 and float(np.max(h)) >= ex_hi - 1e-9, name
     # CROWN never looser than IBP; B&B never looser than CROWN, and close to exact with 256 boxes
     assert crown[0].min() >= ibp[0].min() - 1e-12 and crown[1].max() <= ibp[1].max() + 1e-12
-    assert bnb[0].min() >= crown[0].min() - 1e-12 and bnb[1].max() <= crown[1].max() + 1e-12
-    assert (bnb[1].max() - bnb[0].min()) <= 1.05 * (ex_hi - ex_lo)
+    assert refined[0].min() >= crown[0].min() - 1e-12 and refined[1].max() <= crown[1].max() + 1e-12
+    assert (refined[1].max() - refined[0].min()) <= 1.05 * (ex_hi - ex_lo)
 
 
 def test_tanh_net_with_flip_and_normalisation_bounds_every_layer_on_a_grid(tmp_path):
@@ -78,11 +78,11 @@ def test_tanh_net_with_flip_and_normalisation_bounds_every_layer_on_a_grid(tmp_p
     lo, hi = np.array([-1.0, -1.0]), np.array([1.5, 0.5])  # straddles the flip x0 = 0
     g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 121), np.linspace(lo[1], hi[1], 121)), -1).reshape(-1, 2)
     g = np.concatenate([g, [[0.0, 0.0], [-1e-9, 0.3], [1e-9, 0.3]]])
-    res = B.branch_and_bound(net, lo, hi, _serial(net), max_leaves=64)
+    res = bnb.branch_and_bound(net, lo, hi, _serial(net), max_leaves=64)
     leaves = res["result"]
-    for r in (B.analyse_leaves(net, lo[None], hi[None], "ibp"), B.analyse_leaves(net, lo[None], hi[None], "crown"), leaves):
+    for r in (bnb.analyse_leaves(net, lo[None], hi[None], "ibp"), bnb.analyse_leaves(net, lo[None], hi[None], "crown"), leaves):
         for vid, (l, h) in r.values.items():
-            v = B._evaluate_value(net, g, vid)
+            v = bnb._evaluate_value(net, g, vid)
             # which leaf holds which grid point: any leaf containing it must bound it
             for i in range(len(r.lo)):
                 inside = np.all((g >= r.lo[i]) & (g <= r.hi[i]), axis=1)
@@ -105,12 +105,12 @@ def test_apollo_bounds_hold_against_samples_pgd_and_the_c(apollo_c_dir):
         ctr = elo + (ehi - elo) * rng.random(13)
         lo = np.maximum(elo, ctr - width * (ehi - elo) / 2)
         hi = np.minimum(ehi, ctr + width * (ehi - elo) / 2)
-        r = B.analyse_leaves(net, lo[None], hi[None])
+        r = bnb.analyse_leaves(net, lo[None], hi[None])
         X = lo + (hi - lo) * rng.random((3000, 13))
         for vid, (l, h) in r.values.items():
             objs = np.concatenate([np.eye(net.lengths[vid]), -np.eye(net.lengths[vid])])[:12]
             xa = pgd(tn, lo, hi, objs, upto=vid, restarts=3, steps=25, seed=vid)
-            v = B._evaluate_value(net, np.concatenate([X, xa]), vid)
+            v = bnb._evaluate_value(net, np.concatenate([X, xa]), vid)
             assert np.all(v >= l[0] - 1e-9) and np.all(v <= h[0] + 1e-9), vid
         out_lo, out_hi = r.values[net.output]
         X32 = X.astype(np.float32)
@@ -128,7 +128,7 @@ def test_branch_and_bound_result_does_not_depend_on_the_workers(apollo_c_dir):
     runs = {}
     for workers in (1, 2):
         with Runner(net, workers) as run:
-            res = B.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=96)
+            res = bnb.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=96)
         runs[workers] = res
     a, b = runs[1], runs[2]
     assert np.array_equal(a["lo"], b["lo"]) and np.array_equal(a["hi"], b["hi"])
@@ -142,12 +142,12 @@ def test_ray_backend_gives_the_same_bounds(apollo_c_dir):
     lo, hi = net.envelope
     lo, hi = lo + 0.3 * (hi - lo), lo + 0.5 * (hi - lo)
     with Runner(net, 1) as run:
-        ref = B.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=40)
+        ref = bnb.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=40)
     import ray
 
     try:
         with Runner(net, 2, ray_address="local") as run:
-            got = B.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=40)
+            got = bnb.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=40)
     finally:
         ray.shutdown()
     assert np.array_equal(ref["lo"], got["lo"])

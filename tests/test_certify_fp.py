@@ -10,7 +10,7 @@ import torch
 
 from certify_nets import mlp_onnx
 from rpod.export.codegen import generate
-from rpod.sil import bounds as B
+from rpod.sil import bnb
 from rpod.sil.certify import _per_case
 from rpod.sil.controllers import CController
 from rpod.sil.netread import read_net
@@ -18,7 +18,7 @@ from rpod.sil.torchnet import TorchNet
 
 
 def _fp(net, lo, hi):
-    r = B.analyse_leaves(net, np.atleast_2d(lo), np.atleast_2d(hi), per_case=_per_case)
+    r = bnb.analyse_leaves(net, np.atleast_2d(lo), np.atleast_2d(hi), per_case=_per_case)
     return r.extra["eC"], r.extra["eT"], r.extra["eCT"]
 
 
@@ -100,7 +100,7 @@ def test_apollo_pointwise_bounds_hold_for_c_torch_and_n(apollo_c_dir):
     X[:8] = np.where(rng.random((8, 13)) < 0.5, lo, hi).astype(np.float32)   # largest magnitudes
     X = X[np.all((X >= lo) & (X <= hi), axis=1)]
     X64 = X.astype(np.float64)
-    r = B.analyse_leaves(net, X64, X64, per_case=_per_case)
+    r = bnb.analyse_leaves(net, X64, X64, per_case=_per_case)
     N = TorchNet(net, torch.float64).numpy(X64)
     yc, st = CController(c_dir).run(X)
     yt = TorchPolicyController(DEFAULT_POLICY)(X64)
