@@ -291,6 +291,8 @@ def cmd_certify(args: argparse.Namespace) -> dict:
         raise CommandError(f"--workers must be at least 1, got {args.workers}")
     if args.max_boxes < 1:
         raise CommandError(f"--max-boxes must be at least 1, got {args.max_boxes}")
+    if args.samples < 1:
+        raise CommandError(f"--samples must be at least 1, got {args.samples}")
     try:
         cert = certify(args.onnx, args.c_dir, box=args.box, properties=args.property or (), workers=args.workers,
                        ray_address=args.ray, max_leaves=args.max_boxes, samples=args.samples, seed=args.seed,

@@ -348,6 +348,7 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
         "format": FORMAT,
         "model": {"onnx": onnx_path.name, "onnx_sha256": _sha256(onnx_path), "inputs": net.input_names,
                   "outputs": net.output_names, "output_limits": limits.tolist(),
+                  "output_limits_source": "rpod.output_limits" if net.limits is not None else "none (1 assumed)",
                   "c_prefix": man.get("options", {}).get("prefix")},
         "box": {"lo": lo.tolist(), "hi": hi.tolist(), "source": box_source},
         "method": {
