@@ -228,6 +228,24 @@ def _sil_foreign(args: argparse.Namespace) -> dict:
     return res
 
 
+def cmd_certify(args: argparse.Namespace) -> dict:
+    from rpod.errors import InputError
+    from rpod.sil.certify import certify, summary_lines
+
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
+    if args.max_boxes < 1:
+        raise InputError(f"--max-boxes must be at least 1, got {args.max_boxes}")
+    if args.samples < 1:
+        raise InputError(f"--samples must be at least 1, got {args.samples}")
+    cert = certify(args.onnx, args.c_dir, box=args.box, properties=args.property or (), workers=args.workers,
+                   ray_address=args.ray, max_leaves=args.max_boxes, samples=args.samples, seed=args.seed,
+                   log=None if args.quiet else (lambda s: print(s, flush=True)))
+    print("\n".join(summary_lines(cert)))
+    print(f"wrote {args.c_dir}/certificate.json (listed in its manifest.json, summarised in its README.md)")
+    return cert
+
+
 def cmd_pipeline(args: argparse.Namespace) -> dict:
     from pathlib import Path
 
@@ -353,6 +371,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_sil, outputs={"out": "dir"}, inputs=("policy", "onnx"))
 
+    p = sub.add_parser("certify", help="sound bounds over the whole input envelope: layer bounds, C/Torch float "
+                                       "error, sensitivity, VNN-LIB properties -> certificate.json in the C dir")
+    p.add_argument("onnx", help="the ONNX model the C directory was generated from")
+    p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output); certificate.json "
+                                                  "is written into it and listed in its manifest.json")
+    p.add_argument("--box", metavar="FILE", help='JSON {"lo": [...], "hi": [...]} (default: the model\'s rpod.envelope)')
+    p.add_argument("--property", action="append", metavar="F.vnnlib", help="VNN-LIB property (repeatable)")
+    p.add_argument("--workers", type=int, help="local processes (default: min(4, CPUs))")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the sub-boxes on a Ray cluster ('local': a local instance)")
+    p.add_argument("--max-boxes", type=int, default=1024, help="branch-and-bound budget (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=20000, help="sampled states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_common(p)
+    p.set_defaults(func=cmd_certify, outputs={"c_dir": "dir"}, inputs=("onnx", "box", "property"))
+
     p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
     p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
@@ -398,12 +431,16 @@ def check_arguments(args: argparse.Namespace) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {seed}")
-    inputs = tuple(getattr(args, d) for d in getattr(args, "inputs", ()) if getattr(args, d, None))
+    inputs: list[str] = []  # an input option may be repeatable (a list of files)
+    for dest in getattr(args, "inputs", ()):
+        value = getattr(args, dest, None)
+        if value:
+            inputs.extend(value if isinstance(value, list) else [value])
     outputs = {**getattr(args, "outputs", {}), "json": "file"}
     for dest, kind in outputs.items():
         path = getattr(args, dest, None)
         if path is not None:
-            check_output_path(path, kind, "--" + dest.replace("_", "-"), inputs)
+            check_output_path(path, kind, "--" + dest.replace("_", "-"), tuple(inputs))
 
 
 def main(argv: list[str] | None = None) -> int:
