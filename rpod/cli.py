@@ -18,6 +18,7 @@ from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, REPO_ROOT
 
 
 # ---------------------------------------------------------------------------- core
+CERTIFY_FP_BOXES = 0  # `rpod certify --fp-boxes`: sub-boxes spent tightening |C - N| after branch-and-bound
 MC_DEFAULT_RUNS = 100  # runs drawn from the testing or training range when --runs is not given
 
 
@@ -230,7 +231,8 @@ def _sil_foreign(args: argparse.Namespace) -> dict:
 
 def cmd_certify(args: argparse.Namespace) -> dict:
     from rpod.errors import InputError
-    from rpod.sil.certify import certify, summary_lines
+    from rpod.sil.cert_summary import summary_lines
+    from rpod.sil.certify import certify
 
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
@@ -238,8 +240,11 @@ def cmd_certify(args: argparse.Namespace) -> dict:
         raise InputError(f"--max-boxes must be at least 1, got {args.max_boxes}")
     if args.samples < 1:
         raise InputError(f"--samples must be at least 1, got {args.samples}")
+    if args.fp_boxes < 0:
+        raise InputError(f"--fp-boxes must be non-negative, got {args.fp_boxes}")
     cert = certify(args.onnx, args.c_dir, box=args.box, properties=args.property or (), workers=args.workers,
-                   ray_address=args.ray, max_leaves=args.max_boxes, samples=args.samples, seed=args.seed,
+                   ray_address=args.ray, max_leaves=args.max_boxes, fp_leaves=args.fp_boxes, samples=args.samples,
+                   seed=args.seed,
                    log=None if args.quiet else (lambda s: print(s, flush=True)))
     print("\n".join(summary_lines(cert)))
     print(f"wrote {args.c_dir}/certificate.json (listed in its manifest.json, summarised in its README.md)")
@@ -256,7 +261,7 @@ def cmd_pipeline(args: argparse.Namespace) -> dict:
                                latency_calls=args.latency_calls, seed=args.seed, log=say)
     say("")
     _print_sil(sil, "pipeline")
-    say(f"wrote {result['out']}/: policy.onnx, c/, sil.json, report.md, "
+    say(f"wrote {result['out']}/: policy.onnx, c/ (with certificate.json), sil.json, report.md, "
         f"{', '.join(Path(f).name for f in result['files']['figures'])}, pipeline.json ({result['seconds']:.0f} s)")
     return result
 
@@ -381,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="local processes (default: min(4, CPUs))")
     p.add_argument("--ray", metavar="ADDRESS", help="run the sub-boxes on a Ray cluster ('local': a local instance)")
     p.add_argument("--max-boxes", type=int, default=1024, help="branch-and-bound budget (default: %(default)s)")
+    p.add_argument("--fp-boxes", type=int, default=CERTIFY_FP_BOXES,
+                   help="further sub-boxes split where the certified |C - N| is largest (default: %(default)s)")
     p.add_argument("--samples", type=int, default=20000, help="sampled states (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     _add_common(p)

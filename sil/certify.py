@@ -46,6 +46,7 @@ from rpod.export.metadata import ENVELOPE, INPUTS, OUTPUT_LIMITS, TOLERANCE_FRAC
 from rpod.fileio import write_text_atomic
 from rpod.sil import bnb
 from rpod.sil import bounds as B
+from rpod.sil.cert_summary import tolerance_statement, with_readme_section
 from rpod.sil.fp_error import FLT_MAX, analyse_case
 from rpod.sil.jacobian import abs_max, quaternion_step
 from rpod.sil.netread import CertifyError, Net, read_net
@@ -227,8 +228,12 @@ def _units(net: Net) -> list[str] | None:
 def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.PathLike | tuple | None = None,
             properties: Sequence[str | os.PathLike] = (), workers: int | None = None, ray_address: str | None = None,
             max_leaves: int = 1024, samples: int = 20000, seed: int = 0, json_path: str | os.PathLike | None = None,
-            property_leaves: int = 512, log: Callable[[str], None] | None = None, check_c: bool = True) -> dict:
-    """Certify the generated C in c_dir against the ONNX model over the box; write certificate.json."""
+            property_leaves: int = 512, fp_leaves: int = 0, log: Callable[[str], None] | None = None,
+            check_c: bool = True) -> dict:
+    """Certify the generated C in c_dir against the ONNX model over the box; write certificate.json.
+
+    max_leaves: the branch-and-bound budget on the layer bounds; fp_leaves: further sub-boxes spent
+    splitting where the certified |C - N| is largest (refine_fp_error); property_leaves: per property."""
     t0 = time.perf_counter()
     say = log or (lambda s: None)
     onnx_path, cdir = Path(onnx), Path(c_dir)
@@ -285,6 +290,7 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
         say(f"floating-point error and Jacobian bounds on {len(leaves_lo)} sub-boxes")
         chunks = [(leaves_lo[i:i + bnb.CHUNK], leaves_hi[i:i + bnb.CHUNK]) for i in range(0, len(leaves_lo), bnb.CHUNK)]
         final = bnb._concat(run.evaluate(chunks, full=True))
+        leaves_lo, leaves_hi, final, refinement = refine_fp_error(net, run, final, tol, fp_leaves, say)
         props = [_check_property(s, net, run, tn64, cdir if check_c else None, property_leaves, seed, say) for s in specs]
         backend, n_workers = run.backend, run.workers
 
@@ -316,7 +322,9 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
     fp = {"C_minus_N": eC.tolist(), "Torch_minus_N": eT.tolist(), "C_minus_Torch": eCT.tolist(),
           "tolerance": tol.tolist(), "C_minus_Torch_over_tolerance": (eCT / tol).tolist(),
           "within_tolerance": bool(np.all(eCT <= tol)), "max_abs_value": float(ex["max_abs"].max()),
-          "no_overflow": bool(ex["max_abs"].max() < FLT_MAX / 2)}
+          "no_overflow": bool(ex["max_abs"].max() < FLT_MAX / 2),
+          "widest_dense": max((op.weight.shape[0] for op in net.ops if op.kind == "dense"), default=0)}
+    fp["refinement"] = refinement
     cmp_nodes = [op.node for op in net.ops if op.kind == "compare"]
     if cmp_nodes:
         fp["comparison_slab"] = {"nodes": cmp_nodes, "half_width_C": ex["slab_C"].max(0).tolist(),
@@ -333,6 +341,10 @@ def certify(onnx: str | os.PathLike, c_dir: str | os.PathLike, box: str | os.Pat
         if np.any(s > cert):
             raise RuntimeError(f"internal: sampled |{key}| {s.tolist()} exceeds the certified bound {cert.tolist()}")
         fp[f"{key}_certified_over_sampled"] = (cert / np.maximum(s, 1e-300)).tolist()
+    s_ct = fp.get("sampled_max_C_minus_Torch")
+    fp["sil_tolerance"] = {"certified_over_box": fp["within_tolerance"],
+                           "met_by_sampling": None if s_ct is None else bool(np.all(np.asarray(s_ct) <= tol)),
+                           "statement": tolerance_statement(fp, int(len(XA)))}
 
     # ---- sensitivity
     sens = _sensitivity(net, ex)
@@ -459,17 +471,69 @@ def _sampled_errors(net, tn32, tn64, cdir, X, lo, hi, slab: np.ndarray | None) -
 
 
 def _update_manifest(cdir: Path, cert: dict, text: str) -> None:
+    """List certificate.json in the C directory's manifest.json and refresh the certificate section of its
+    README.md (its new sha256 in the manifest too), so `rpod codegen` still sees an unchanged output of its
+    own; the generator's other files are left as they are."""
     mpath = cdir / "manifest.json"
     man = json.loads(mpath.read_text())
-    man.setdefault("files", {})["certificate.json"] = hashlib.sha256(text.encode()).hexdigest()
+    files = man.setdefault("files", {})
+    files["certificate.json"] = hashlib.sha256(text.encode()).hexdigest()
+    readme = cdir / "README.md"
+    if readme.is_file() and "README.md" in files:
+        new_readme = with_readme_section(readme.read_text(), cert)
+        write_text_atomic(readme, new_readme)
+        files["README.md"] = hashlib.sha256(new_readme.encode()).hexdigest()
     fp = cert["floating_point"]
     man["certificate"] = {
         "file": "certificate.json", "format": FORMAT, "sub_boxes": cert["sub_boxes"],
         "C_minus_Torch_over_tolerance_max": max(fp["C_minus_Torch_over_tolerance"]),
+        "C_minus_N_over_tolerance_max": max(c / t for c, t in zip(fp["C_minus_N"], fp["tolerance"])),
         "within_tolerance": fp["within_tolerance"], "no_overflow": fp["no_overflow"],
         "properties": {p["name"]: p["verdict"] for p in cert["properties"]},
     }
     write_text_atomic(mpath, json.dumps(man, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def refine_fp_error(net: Net, run: Runner, final: bnb.LeafBounds, tol: np.ndarray, extra: int,
+                    say) -> tuple[np.ndarray, np.ndarray, bnb.LeafBounds, dict]:
+    """Spend `extra` more sub-boxes (0: none) where the certified |C - N| / tol is largest, and bound |C - N|
+    on the single state at the centre of the worst sub-box (the value that splitting tends to).
+
+    The rounding bound of a sub-box grows with its width (the intervals of the Jacobians that weight each
+    rounding site lose the correlation between layers), so halving the worst sub-boxes lowers the maximum,
+    towards the bound of a single state. Each round halves the CHUNK sub-boxes of largest ratio (ties:
+    lowest index; the split axis is branch-and-bound's), so the result does not depend on the executor.
+    On the shipped policy this buys little (the bound falls only when every input's width shrinks, see the
+    README), which is why `rpod certify --fp-boxes` defaults to 0."""
+    def ratio(r):
+        return (r.extra["eC"] / tol).max(1)
+
+    before = (final.extra["eC"].max(0) / tol).tolist()
+    start, res = len(final.lo), final
+    while len(res.lo) - start + bnb.CHUNK <= extra:  # each round: CHUNK boxes become 2 x CHUNK
+        q = ratio(res)
+        order = np.lexsort((np.arange(len(q)), -q))
+        pick = np.sort(order[:bnb.CHUNK])
+        keep = np.setdiff1d(np.arange(len(q)), pick)
+        new_lo, new_hi = [], []
+        for i in pick:
+            a, b_, c, d = bnb.split(res.lo[i], res.hi[i], res.score[i])
+            new_lo += [a, c]
+            new_hi += [b_, d]
+        new_lo, new_hi = np.array(new_lo), np.array(new_hi)
+        chunks = [(new_lo[i:i + bnb.CHUNK], new_hi[i:i + bnb.CHUNK]) for i in range(0, len(new_lo), bnb.CHUNK)]
+        res = bnb._concat([bnb._take(res, keep), *run.evaluate(chunks, full=True)])
+        say(f"|C - N| refinement: {len(res.lo)} sub-boxes, max |C - N| / tol {float(ratio(res).max()):.4g}")
+    worst = int(np.argmax(ratio(res)))
+    centre = ((res.lo[worst] + res.hi[worst]) / 2)[None]  # a zero-width box: the bound splitting tends to
+    point = bnb._concat(run.evaluate([(centre, centre)], full=True))
+    info = {"leaves_before": int(start), "leaves_after": int(len(res.lo)),
+            "C_minus_N_over_tolerance_before": before,
+            "C_minus_N_over_tolerance_after": (res.extra["eC"].max(0) / tol).tolist(),
+            "C_minus_N_over_tolerance_at_a_point": (point.extra["eC"][0] / tol).tolist(),
+            "point": centre[0].tolist(),
+            "rule": f"split the sub-boxes of largest certified |C - N| / tolerance, {bnb.CHUNK} per round"}
+    return res.lo, res.hi, res, info
 
 
 # ------------------------------------------------------------------------------------------ properties
@@ -571,41 +635,3 @@ def _search_counterexample(spec: Spec, net: Net, tn64, lo, hi, cdir, seed) -> di
         yc = yc.astype(np.float64)[0]
         out.update({"y_C": yc.tolist(), "c_status": int(st[0]), "confirmed_by_C": bool(spec.output_unsafe(yc)[0])})
     return out
-
-
-def summary_lines(cert: dict) -> list[str]:
-    """Human-readable summary (CLI, report, README)."""
-    fp = cert["floating_point"]
-    lines = [f"certificate over {cert['box']['source']}: {cert['sub_boxes']} sub-boxes, "
-             f"{cert['run']['wall_s']:.1f} s ({cert['run']['backend']}, {cert['run']['workers']} worker(s))",
-             "| output | certified |C-Torch| | tolerance | ratio | sampled max | certified/sampled |",
-             "|---|---|---|---|---|---|"]
-    for j, name in enumerate(cert["model"]["outputs"]):
-        s = fp.get("sampled_max_C_minus_Torch", [float("nan")] * len(fp["C_minus_Torch"]))[j]
-        lines.append(f"| {name} | {fp['C_minus_Torch'][j]:.3g} | {fp['tolerance'][j]:.3g} | "
-                     f"{fp['C_minus_Torch_over_tolerance'][j]:.3g} | {s:.3g} | "
-                     f"{fp['C_minus_Torch_certified_over_sampled'][j]:.3g} |")
-    lines.append(f"within tolerance on every output: {fp['within_tolerance']}; no overflow: {fp['no_overflow']} "
-                 f"(largest |value| {fp['max_abs_value']:.4g})")
-    lines.append("| layer | IBP width/sampled | CROWN | B&B |")
-    lines.append("|---|---|---|---|")
-    for L in cert["layer_bounds"]:
-        lines.append(f"| {L['node']} ({L['neurons']}) | {L['ibp_width_over_sampled']:.3g} | "
-                     f"{L['crown_width_over_sampled']:.3g} | {L['bnb_width_over_sampled']:.3g} |")
-    if "worst_action_change" in cert["sensitivity"]:
-        lines.append("worst-case action change under navigation errors: " + ", ".join(
-            f"{n} {d:.3g} ({r * 100:.2g} % of limit)" for n, d, r in zip(
-                cert["model"]["outputs"], cert["sensitivity"]["worst_action_change"],
-                cert["sensitivity"]["worst_action_change_over_limit"])))
-        if "sampled_worst_action_change" in cert["sensitivity"]:
-            lines.append("  sampled worst case: " + ", ".join(
-                f"{n} {d:.3g}" for n, d in zip(cert["model"]["outputs"], cert["sensitivity"]["sampled_worst_action_change"])))
-    for p in cert["properties"]:
-        lines.append(f"property {p['name']}: {p['verdict']} ({p['sub_boxes']} sub-boxes)")
-        s = p.get("sensitivity", {})
-        if "worst_action_change" in s:
-            lines.append(f"  on its input box: certified |C-Torch| {max(p['C_minus_Torch']):.3g}; worst-case action "
-                         "change under navigation errors: " + ", ".join(
-                             f"{n} {d:.3g} ({r * 100:.2g} %)" for n, d, r in zip(
-                                 cert["model"]["outputs"], s["worst_action_change"], s["worst_action_change_over_limit"])))
-    return lines

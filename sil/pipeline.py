@@ -1,6 +1,8 @@
-"""run_pipeline: the main job on one policy file, export -> codegen -> compile -> SIL -> benchmark -> report.
+"""run_pipeline: the main job on one policy file, export -> codegen -> compile -> certify -> SIL -> benchmark
+-> report.
 
-Writes into OUT/apollo/: policy.onnx, c/ (the generated controller), sil.json, report.md, the figures and
+Writes into OUT/apollo/: policy.onnx, c/ (the generated controller, with certificate.json from `rpod
+certify` listed in its manifest), sil.json, report.md (with the certificate's summary), the figures and
 pipeline.json (the returned result: per-stage facts and timings, the SIL numbers, the files written).
 """
 
@@ -15,10 +17,16 @@ from rpod.errors import InputError
 from rpod.export.codegen import generate
 from rpod.export.onnx_export import export_policy
 from rpod.fileio import check_output_path, output_dir, write_json
-from rpod.paths import DEFAULT_POLICY
+from rpod.paths import DEFAULT_POLICY, REPO_ROOT
 from rpod.sil.cbuild import build, strict_compile
+from rpod.sil.certify import certify
 from rpod.sil.run import run_sil
 from rpod.train.checkpoint import load_policy
+
+# The shipped policy's VNN-LIB properties, checked by the pipeline's certify step.
+PROPERTIES = (REPO_ROOT / "configs" / "properties" / "apollo_dock_braking.vnnlib",
+              REPO_ROOT / "configs" / "properties" / "apollo_envelope_limits.vnnlib")
+CERTIFY_BOXES = 1024  # branch-and-bound sub-boxes over the envelope (`rpod certify`'s default; about a minute)
 
 
 def run_pipeline(policy: str | os.PathLike, out_root: str | os.PathLike, runs: int = 200, samples: int = 10000,
@@ -48,28 +56,38 @@ def _run_stages(policy: Path, out: Path, runs: int, samples: int, latency_calls:
     t_all = time.perf_counter()
 
     t = time.perf_counter()
-    say(f"[1/5] export   {policy} -> {onnx_path}")
+    say(f"[1/6] export   {policy} -> {onnx_path}")
     exp = export_policy(policy, onnx_path)
     stages["export"] = {"onnx": str(onnx_path), "verified_states": exp["verified_states"],
                         "ops": exp["ops"], "seconds": time.perf_counter() - t}
 
     t = time.perf_counter()
-    say(f"[2/5] codegen  {onnx_path} -> {c_dir}")
+    say(f"[2/6] codegen  {onnx_path} -> {c_dir}")
     man = generate(onnx_path, c_dir, prefix="rpod_policy", precision="float")
     stages["codegen"] = {"c_dir": str(c_dir), "layers": man.get("layers"), "seconds": time.perf_counter() - t}
 
     t = time.perf_counter()
-    say("[3/5] compile  strict `make` of the library, cffi extension for the SIL")
+    say("[3/6] compile  strict `make` of the library, cffi extension for the SIL")
     strict = strict_compile(c_dir)
     built = build(c_dir)
     stages["compile"] = {**strict, "cffi_module": str(built.path), "cached": built.cached,
                          "flags": list(built.flags), "seconds": time.perf_counter() - t}
 
     t = time.perf_counter()
-    say(f"[4/5] SIL      open loop ({samples} states), closed loop ({runs} runs, testing range); "
-        f"[5/5] latency benchmark ({latency_calls} calls per path)")
+    say(f"[4/6] certify  sound bounds over the envelope ({CERTIFY_BOXES} sub-boxes), "
+        f"{len(PROPERTIES)} properties -> {c_dir / 'certificate.json'}")
+    cert = certify(onnx_path, c_dir, properties=PROPERTIES, max_leaves=CERTIFY_BOXES,
+                   log=lambda s: say(f"         {s}"))
+    stages["certify"] = {"certificate": str(c_dir / "certificate.json"), "sub_boxes": cert["sub_boxes"],
+                         "within_tolerance": cert["floating_point"]["within_tolerance"],
+                         "properties": {p["name"]: p["verdict"] for p in cert["properties"]},
+                         "seconds": time.perf_counter() - t}
+
+    t = time.perf_counter()
+    say(f"[5/6] SIL      open loop ({samples} states), closed loop ({runs} runs, testing range); "
+        f"[6/6] latency benchmark ({latency_calls} calls per path)")
     sil = run_sil(policy, c_dir, onnx=onnx_path, runs=runs, samples=samples, seed=seed,
-                  out_dir=out, latency_calls=latency_calls, log=lambda s: say(f"         {s}"))
+                  out_dir=out, latency_calls=latency_calls, log=lambda s: say(f"         {s}"), certificate=cert)
     stages["sil"] = {"json": str(out / "sil.json"), "report": str(out / "report.md"),
                      "seconds": time.perf_counter() - t}
 
@@ -78,7 +96,9 @@ def _run_stages(policy: Path, out: Path, runs: int, samples: int, latency_calls:
         "stages": stages, "seconds": time.perf_counter() - t_all,
         "open_loop": sil["open_loop"], "closed_loop": sil["closed_loop"], "latency_ns": sil["latency_ns"],
         "budget_ns": sil["budget_ns"], "machine": sil["machine"],
-        "files": {"onnx": str(onnx_path), "c_dir": str(c_dir), "sil_json": str(out / "sil.json"),
+        "certificate": sil.get("certificate"),
+        "files": {"onnx": str(onnx_path), "c_dir": str(c_dir), "certificate": str(c_dir / "certificate.json"),
+                  "sil_json": str(out / "sil.json"),
                   "report": str(out / "report.md"),
                   "figures": [str(out / f) for k, f in sil.get("files", {}).items() if f.endswith(".png")]},
     }

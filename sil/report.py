@@ -167,6 +167,10 @@ def markdown(result: dict, figures: dict[str, str]) -> str:
         lines += [f"![latency]({figures['latency']})", ""]
     if "open_loop" in figures:
         lines += [f"![open-loop errors]({figures['open_loop']})", ""]
+    if result.get("certificate"):
+        from rpod.sil.cert_summary import markdown as certificate_markdown
+
+        lines += [certificate_markdown(result["certificate"])]
     lines += ["## Machine", ""] + [f"- {k}: {v}" for k, v in m.items()] + [""]
     return "\n".join(lines)
 

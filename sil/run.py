@@ -42,8 +42,11 @@ def _split(d: dict, keys: tuple[str, ...]) -> tuple[dict, dict]:
 
 def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.PathLike | None = None,
             runs: int = 200, samples: int = 10000, seed: int = 2026, out_dir: str | os.PathLike | None = None,
-            latency_calls: int = 100000, log: Callable[[str], None] | None = None) -> dict:
-    """Open loop, closed loop and latency of the C controller in c_dir against the policy file."""
+            latency_calls: int = 100000, log: Callable[[str], None] | None = None,
+            certificate: dict | None = None) -> dict:
+    """Open loop, closed loop and latency of the C controller in c_dir against the policy file.
+
+    `certificate`: the c_dir's certificate.json content (rpod.sil.certify), summarised in the report."""
     say = log or (lambda s: None)
     if runs <= 0 or samples <= 0 or latency_calls <= 0:
         raise InputError(f"runs, samples and latency calls must be positive (got {runs}, {samples}, {latency_calls})")
@@ -136,6 +139,14 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
         "machine": bench_machine(),
         "timings_s": timings,
     }
+    if certificate is not None:
+        fp = certificate["floating_point"]
+        result["certificate"] = {
+            "file": str(Path(c_dir) / "certificate.json"), "sub_boxes": certificate["sub_boxes"],
+            "wall_s": certificate["run"]["wall_s"], "C_minus_Torch_over_tolerance": fp["C_minus_Torch_over_tolerance"],
+            "C_minus_N_over_tolerance": [c / t for c, t in zip(fp["C_minus_N"], fp["tolerance"])],
+            "within_tolerance": fp["within_tolerance"], "no_overflow": fp["no_overflow"],
+            "properties": {p["name"]: p["verdict"] for p in certificate["properties"]}}
     if out_dir is not None:
         from rpod.sil.report import write_report
 
@@ -144,6 +155,7 @@ def run_sil(policy: str | os.PathLike, c_dir: str | os.PathLike, onnx: str | os.
         view = dict(result)
         view["open_loop"] = ol
         view["closed_loop"] = cl
+        view["certificate"] = certificate
         result["files"] = write_report(view, cl_runs, lat_samples, sc, out_dir)
         timings["report_s"] = time.perf_counter() - t
         result["files"]["json"] = "sil.json"

@@ -38,6 +38,24 @@ def check_tool(name: str, present: bool | None = None) -> None:
     pytest.skip(why)
 
 
+def require_module(name: str, extra: str):
+    """Import and return Python module `name` of the optional extra `extra` (which the dev extra includes):
+    under CI=true a missing one fails, locally the test skips, saying why."""
+    try:
+        return __import__(name)
+    except ImportError:
+        why = f"{name} not installed (pip install 'rpod[{extra}]'; the dev extra includes it)"
+        if in_ci():
+            pytest.fail(f"CI=true and {why}", pytrace=False)
+        pytest.skip(why)
+
+
+@pytest.fixture(scope="session")
+def ray_module():
+    """The `ray` module (extra rpod[ray], in dev): fails under CI=true when missing, skips locally."""
+    return require_module("ray", "ray")
+
+
 @pytest.fixture(scope="session")
 def require_tool():
     """check_tool as a fixture: `def test_x(require_tool): require_tool("valgrind")`."""

@@ -136,15 +136,13 @@ def test_branch_and_bound_result_does_not_depend_on_the_workers(apollo_c_dir):
     assert len(a["lo"]) > 32  # more than one chunk, so the work was really split
 
 
-def test_ray_backend_gives_the_same_bounds(apollo_c_dir):
-    pytest.importorskip("ray")
+def test_ray_backend_gives_the_same_bounds(apollo_c_dir, ray_module):
     net = read_net(apollo_c_dir[0])
     lo, hi = net.envelope
     lo, hi = lo + 0.3 * (hi - lo), lo + 0.5 * (hi - lo)
     with Runner(net, 1) as run:
         ref = bnb.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=40)
-    import ray
-
+    ray = ray_module
     try:
         with Runner(net, 2, ray_address="local") as run:
             got = bnb.branch_and_bound(net, lo, hi, run.evaluate, max_leaves=40)

@@ -156,10 +156,38 @@ def test_certificate_does_not_depend_on_the_worker_count(tmp_path):
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
-def test_cli_unreachable_ray_cluster_is_a_one_line_error(tmp_path, capsys):
-    pytest.importorskip("ray")
+def test_cli_unreachable_ray_cluster_is_a_one_line_error(tmp_path, capsys, ray_module):
     onnx_path, c_dir = _tiny_model(tmp_path)
     assert main(["certify", str(onnx_path), "--c-dir", str(c_dir), "--ray", "127.0.0.1:1", "--samples", "200"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("rpod certify: error: cannot reach the Ray cluster at 127.0.0.1:1") and "\n" not in err
     assert not (c_dir / "certificate.json").exists()
+
+
+def test_certificate_section_in_the_c_readme_is_refreshed_and_codegen_still_replaces_the_dir(tmp_path):
+    from rpod.sil.cert_summary import README_BEGIN, README_END, markdown
+    from rpod.sil.certify import certify
+
+    onnx_path, c_dir = _tiny_model(tmp_path)
+    generated = (c_dir / "README.md").read_text()
+    for _ in range(2):  # a second run replaces the section, it does not add one
+        cert = certify(onnx_path, c_dir, workers=1, max_leaves=40, samples=500)
+    readme = (c_dir / "README.md").read_text()
+    assert readme.startswith(generated.rstrip("\n")) and readme.count(README_BEGIN) == 1 == readme.count(README_END)
+    assert "certificate.json" in readme.split(README_BEGIN)[1]
+    man = json.loads((c_dir / "manifest.json").read_text())
+    import hashlib
+
+    for name in ("README.md", "certificate.json"):
+        assert man["files"][name] == hashlib.sha256((c_dir / name).read_bytes()).hexdigest()
+    assert man["certificate"]["C_minus_N_over_tolerance_max"] == pytest.approx(
+        max(c / t for c, t in zip(cert["floating_point"]["C_minus_N"], cert["floating_point"]["tolerance"])))
+    # the directory is still an unchanged output of the generator: regenerating replaces it (certificate dropped)
+    generate(onnx_path, c_dir, prefix="tiny", precision="float")
+    assert not (c_dir / "certificate.json").exists() and (c_dir / "README.md").read_text() == generated
+    # the SIL report's section names every output with its certified bounds and the property verdicts
+    text = markdown(cert)
+    fp = cert["floating_point"]
+    for j, name in enumerate(cert["model"]["outputs"]):
+        assert f"| {name} | {fp['tolerance'][j]:.3g} | {fp['C_minus_Torch'][j]:.3g} |" in text
+    assert fp["sil_tolerance"]["statement"] in text and f"{cert['sub_boxes']:,} sub-boxes" in text
