@@ -16,9 +16,17 @@ def _g(v: float) -> str:
     return f"{v:.3g}"
 
 
+def _n(v: float) -> str:
+    """Two significant digits, without an exponent between 0.001 and 100,000."""
+    r = float(f"{v:.2g}")
+    if r == 0 or not 1e-3 <= abs(r) < 1e5:
+        return f"{v:.2g}"
+    return f"{r:,.0f}" if abs(r) >= 10 else f"{r:g}"
+
+
 def _span(values: list[float]) -> str:
-    lo, hi = min(values), max(values)
-    return _g(lo) if f"{lo:.2g}" == f"{hi:.2g}" else f"{lo:.2g}-{hi:.2g}"
+    lo, hi = _n(min(values)), _n(max(values))
+    return lo if lo == hi else f"{lo}-{hi}"
 
 
 def tolerance_statement(fp: dict, samples: int) -> str:
@@ -37,9 +45,9 @@ def tolerance_statement(fp: dict, samples: int) -> str:
             f"exact network, the part the generator controls) is {_span(cn)} x: a sound bound must assume every "
             f"rounding of a {fp.get('widest_dense', 'wide')}-term float32 sum has its worst size and sign (errors "
             f"grow like n u, real ones like sqrt(n) u), and Torch's summation order (BLAS blocking, SIMD lanes, "
-            f"FMA) is unknown, so |Torch - N| is bounded for every order ({_span(fp['Torch_minus_N'])} absolute). "
-            f"The equivalence with Torch therefore rests on the SIL samples; what holds for every state of the box "
-            f"is below (no overflow, the layer bounds, the properties).")
+            f"FMA) is unknown, so |Torch - N| is bounded for every order ({_span(fp['Torch_minus_N'])} in output units). "
+            f"The equivalence with Torch therefore rests on the SIL samples; over every state of the box the "
+            f"certificate establishes the rest: no overflow, the layer bounds and the properties.")
 
 
 def summary_lines(cert: dict) -> list[str]:
