@@ -258,7 +258,8 @@ def cmd_pipeline(args: argparse.Namespace) -> dict:
 
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     result, sil = run_pipeline(args.policy, args.out, runs=args.runs, samples=args.samples,
-                               latency_calls=args.latency_calls, seed=args.seed, log=say)
+                               latency_calls=args.latency_calls, seed=args.seed, certify_boxes=args.certify_boxes,
+                               log=say)
     say("")
     _print_sil(sil, "pipeline")
     say(f"wrote {result['out']}/: policy.onnx, c/ (with certificate.json), sil.json, report.md, "
@@ -393,12 +394,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_certify, outputs={"c_dir": "dir"}, inputs=("onnx", "box", "property"))
 
-    p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
+    p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, certify, SIL, "
+                                        "benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
     p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
     p.add_argument("--runs", type=int, default=200, help="closed-loop runs (default: %(default)s)")
     p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
     p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
+    p.add_argument("--certify-boxes", type=int, default=1024,
+                   help="the certificate's branch-and-bound sub-boxes of the envelope (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2026)
     _add_common(p)
     p.set_defaults(func=cmd_pipeline, outputs={"out": "dir"}, inputs=("policy",))

@@ -30,11 +30,12 @@ CERTIFY_BOXES = 1024  # branch-and-bound sub-boxes over the envelope (`rpod cert
 
 
 def run_pipeline(policy: str | os.PathLike, out_root: str | os.PathLike, runs: int = 200, samples: int = 10000,
-                 latency_calls: int = 100000, seed: int = 2026,
+                 latency_calls: int = 100000, seed: int = 2026, certify_boxes: int = CERTIFY_BOXES,
                  log: Callable[[str], None] | None = None) -> tuple[dict, dict]:
     """Run every stage on `policy` into `out_root`/apollo/; write pipeline.json and return its content with
     the full run_sil result (which also holds the per-section details that pipeline.json leaves out).
 
+    certify_boxes: the certificate's branch-and-bound budget (sub-boxes of the envelope).
     `log` receives one line per stage (and the SIL's progress lines, indented); None: silent."""
     say = log or (lambda s: None)
     policy = Path(policy)
@@ -42,15 +43,17 @@ def run_pipeline(policy: str | os.PathLike, out_root: str | os.PathLike, runs: i
         hint = ("the shipped policy is not there yet: train one (`make train`) and ship it as "
                 "models/apollo/policy.pt, or pass --policy FILE") if policy == DEFAULT_POLICY else "no such file"
         raise InputError(f"{policy}: {hint}")
+    if certify_boxes < 1:
+        raise InputError(f"--certify-boxes must be at least 1, got {certify_boxes}")
     load_policy(policy)  # a bad policy file is refused here, before any folder is made
     out = Path(out_root) / "apollo"
     check_output_path(out, "dir", "--out")
     with output_dir(out):
-        return _run_stages(policy, out, runs, samples, latency_calls, seed, say)
+        return _run_stages(policy, out, runs, samples, latency_calls, seed, certify_boxes, say)
 
 
 def _run_stages(policy: Path, out: Path, runs: int, samples: int, latency_calls: int, seed: int,
-                say: Callable[[str], None]) -> tuple[dict, dict]:
+                certify_boxes: int, say: Callable[[str], None]) -> tuple[dict, dict]:
     onnx_path, c_dir = out / "policy.onnx", out / "c"
     stages: dict[str, dict] = {}
     t_all = time.perf_counter()
@@ -74,9 +77,9 @@ def _run_stages(policy: Path, out: Path, runs: int, samples: int, latency_calls:
                          "flags": list(built.flags), "seconds": time.perf_counter() - t}
 
     t = time.perf_counter()
-    say(f"[4/6] certify  sound bounds over the envelope ({CERTIFY_BOXES} sub-boxes), "
+    say(f"[4/6] certify  sound bounds over the envelope ({certify_boxes} sub-boxes), "
         f"{len(PROPERTIES)} properties -> {c_dir / 'certificate.json'}")
-    cert = certify(onnx_path, c_dir, properties=PROPERTIES, max_leaves=CERTIFY_BOXES,
+    cert = certify(onnx_path, c_dir, properties=PROPERTIES, max_leaves=certify_boxes,
                    log=lambda s: say(f"         {s}"))
     stages["certify"] = {"certificate": str(c_dir / "certificate.json"), "sub_boxes": cert["sub_boxes"],
                          "within_tolerance": cert["floating_point"]["within_tolerance"],

@@ -69,7 +69,8 @@ def test_bad_inputs_are_refused_cleanly(tmp_path):
 
 def test_help_lists_every_command():
     r = rpod("--help")
-    for cmd in ("train", "ship", "mc", "export", "envelope", "codegen", "sil", "pipeline", "optimal", "report"):
+    for cmd in ("train", "ship", "mc", "export", "envelope", "codegen", "sil", "certify", "pipeline", "optimal",
+                "report"):
         assert re.search(rf"^\s+{cmd}\s", r.stdout, flags=re.M), cmd
 
 

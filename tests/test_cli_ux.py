@@ -132,6 +132,8 @@ def test_resume_without_a_checkpoint_says_what_to_do(tmp_path, tiny_config):
     (["sil", "--c-dir", "{dir}", "--out", "{file}"], "--out", "is a file, expected a directory"),
     (["sil", "--c-dir", "{dir}", "--json", "{dir}"], "--json", "is a directory"),
     (["pipeline", "--out", "{file}"], "--out", "is a file, expected a directory"),
+    (["certify", "{file}", "--c-dir", "{file}"], "--c-dir", "is a file, expected a directory"),
+    (["certify", "{file}", "--c-dir", "{dir}", "--json", "{dir}"], "--json", "is a directory"),
     (["report", "--out", "{file}/r"], "--out", "is a file, not a directory"),
     (["report", "--json", "{file}/r.json"], "--json", "is a file, not a directory"),
 ])

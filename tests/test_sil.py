@@ -34,7 +34,7 @@ def pipeline_run(small_policy, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("pipeline")
     rc = main(["pipeline", "--policy", str(small_policy), "--out", str(out), "--runs", "6", "--samples", "2000",
-               "--latency-calls", "3000", "--quiet", "--json", str(out / "result.json")])
+               "--latency-calls", "3000", "--certify-boxes", "64", "--quiet", "--json", str(out / "result.json")])
     return rc, out / "apollo", out / "result.json"
 
 
@@ -220,7 +220,16 @@ def test_pipeline_writes_everything_and_sil_json_has_the_contract_keys(pipeline_
     report = (d / "report.md").read_text()
     assert "C vs Torch" in report and r["machine"]["cpu"] in report and "sil_latency.png" in report
     summary = json.loads(result_json.read_text())
-    assert summary["pass"] and set(summary["stages"]) == {"export", "codegen", "compile", "sil"}
+    assert summary["pass"] and set(summary["stages"]) == {"export", "codegen", "compile", "certify", "sil"}
+    # the certificate: in the C directory, listed in its manifest and README, summarised in the SIL report
+    cert = json.loads((d / "c" / "certificate.json").read_text())
+    man = json.loads((d / "c" / "manifest.json").read_text())
+    assert 1 < cert["sub_boxes"] <= 64 and man["certificate"]["sub_boxes"] == cert["sub_boxes"]
+    assert "certificate.json" in man["files"] and "certificate.json" in (d / "c" / "README.md").read_text()
+    assert {p["name"] for p in cert["properties"]} == {"apollo_dock_braking", "apollo_envelope_limits"}
+    assert "## Certificate over the whole envelope" in report
+    assert f"| F_x | {cert['floating_point']['tolerance'][0]:.3g} | {cert['floating_point']['C_minus_Torch'][0]:.3g} |" in report
+    assert r["certificate"]["properties"] == {p["name"]: p["verdict"] for p in cert["properties"]}
 
 
 def test_sil_cli_fails_on_a_foreign_controller(art, small_policy, tmp_path):
