@@ -18,6 +18,7 @@ from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, REPO_ROOT
 
 
 # ---------------------------------------------------------------------------- core
+CERTIFY_FP_BOXES = 0  # `rpod certify --fp-boxes`: sub-boxes spent tightening |C - N| after branch-and-bound
 MC_DEFAULT_RUNS = 100  # runs drawn from the testing or training range when --runs is not given
 
 
@@ -280,6 +281,28 @@ def cmd_rta_cost(args: argparse.Namespace) -> dict:
     return res
 
 
+def cmd_certify(args: argparse.Namespace) -> dict:
+    from rpod.errors import InputError
+    from rpod.sil.cert_summary import summary_lines
+    from rpod.sil.certify import certify
+
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
+    if args.max_boxes < 1:
+        raise InputError(f"--max-boxes must be at least 1, got {args.max_boxes}")
+    if args.samples < 1:
+        raise InputError(f"--samples must be at least 1, got {args.samples}")
+    if args.fp_boxes < 0:
+        raise InputError(f"--fp-boxes must be non-negative, got {args.fp_boxes}")
+    cert = certify(args.onnx, args.c_dir, box=args.box, properties=args.property or (), workers=args.workers,
+                   ray_address=args.ray, max_leaves=args.max_boxes, fp_leaves=args.fp_boxes, samples=args.samples,
+                   seed=args.seed,
+                   log=None if args.quiet else (lambda s: print(s, flush=True)))
+    print("\n".join(summary_lines(cert)))
+    print(f"wrote {args.c_dir}/certificate.json (listed in its manifest.json, summarised in its README.md)")
+    return cert
+
+
 def cmd_pipeline(args: argparse.Namespace) -> dict:
     from pathlib import Path
 
@@ -287,10 +310,11 @@ def cmd_pipeline(args: argparse.Namespace) -> dict:
 
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     result, sil = run_pipeline(args.policy, args.out, runs=args.runs, samples=args.samples,
-                               latency_calls=args.latency_calls, seed=args.seed, log=say)
+                               latency_calls=args.latency_calls, seed=args.seed, certify_boxes=args.certify_boxes,
+                               log=say)
     say("")
     _print_sil(sil, "pipeline")
-    say(f"wrote {result['out']}/: policy.onnx, c/, sil.json, report.md, "
+    say(f"wrote {result['out']}/: policy.onnx, c/ (with certificate.json), sil.json, report.md, "
         f"{', '.join(Path(f).name for f in result['files']['figures'])}, pipeline.json ({result['seconds']:.0f} s)")
     return result
 
@@ -432,12 +456,32 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_rta_cost, inputs=("config",))
 
-    p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, SIL, benchmark")
+    p = sub.add_parser("certify", help="sound bounds over the whole input envelope: layer bounds, C/Torch float "
+                                       "error, sensitivity, VNN-LIB properties -> certificate.json in the C dir")
+    p.add_argument("onnx", help="the ONNX model the C directory was generated from")
+    p.add_argument("--c-dir", required=True, help="generated C directory (`rpod codegen` output); certificate.json "
+                                                  "is written into it and listed in its manifest.json")
+    p.add_argument("--box", metavar="FILE", help='JSON {"lo": [...], "hi": [...]} (default: the model\'s rpod.envelope)')
+    p.add_argument("--property", action="append", metavar="F.vnnlib", help="VNN-LIB property (repeatable)")
+    p.add_argument("--workers", type=int, help="local processes (default: min(4, CPUs))")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the sub-boxes on a Ray cluster ('local': a local instance)")
+    p.add_argument("--max-boxes", type=int, default=1024, help="branch-and-bound budget (default: %(default)s)")
+    p.add_argument("--fp-boxes", type=int, default=CERTIFY_FP_BOXES,
+                   help="further sub-boxes split where the certified |C - N| is largest (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=20000, help="sampled states (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_common(p)
+    p.set_defaults(func=cmd_certify, outputs={"c_dir": "dir"}, inputs=("onnx", "box", "property"))
+
+    p = sub.add_parser("pipeline", help="the main job on the shipped policy: export, codegen, compile, certify, SIL, "
+                                        "benchmark")
     p.add_argument("--out", default="build/", help="output root; results go to OUT/apollo/ (default: %(default)s)")
     p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy file (default: the shipped one)")
     p.add_argument("--runs", type=int, default=200, help="closed-loop runs (default: %(default)s)")
     p.add_argument("--samples", type=int, default=10000, help="open-loop states (default: %(default)s)")
     p.add_argument("--latency-calls", type=int, default=100000, help="timed calls per path (default: %(default)s)")
+    p.add_argument("--certify-boxes", type=int, default=1024,
+                   help="the certificate's branch-and-bound sub-boxes of the envelope (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2026)
     _add_common(p)
     p.set_defaults(func=cmd_pipeline, outputs={"out": "dir"}, inputs=("policy",))
@@ -477,12 +521,16 @@ def check_arguments(args: argparse.Namespace) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and seed < 0:
         raise InputError(f"--seed must be a non-negative integer, got {seed}")
-    inputs = tuple(getattr(args, d) for d in getattr(args, "inputs", ()) if getattr(args, d, None))
+    inputs: list[str] = []  # an input option may be repeatable (a list of files)
+    for dest in getattr(args, "inputs", ()):
+        value = getattr(args, dest, None)
+        if value:
+            inputs.extend(value if isinstance(value, list) else [value])
     outputs = {**getattr(args, "outputs", {}), "json": "file"}
     for dest, kind in outputs.items():
         path = getattr(args, dest, None)
         if path is not None:
-            check_output_path(path, kind, "--" + dest.replace("_", "-"), inputs)
+            check_output_path(path, kind, "--" + dest.replace("_", "-"), tuple(inputs))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,6 +38,24 @@ def check_tool(name: str, present: bool | None = None) -> None:
     pytest.skip(why)
 
 
+def require_module(name: str, extra: str):
+    """Import and return Python module `name` of the optional extra `extra` (which the dev extra includes):
+    under CI=true a missing one fails, locally the test skips, saying why."""
+    try:
+        return __import__(name)
+    except ImportError:
+        why = f"{name} not installed (pip install 'rpod[{extra}]'; the dev extra includes it)"
+        if in_ci():
+            pytest.fail(f"CI=true and {why}", pytrace=False)
+        pytest.skip(why)
+
+
+@pytest.fixture(scope="session")
+def ray_module():
+    """The `ray` module (extra rpod[ray], in dev): fails under CI=true when missing, skips locally."""
+    return require_module("ray", "ray")
+
+
 @pytest.fixture(scope="session")
 def require_tool():
     """check_tool as a fixture: `def test_x(require_tool): require_tool("valgrind")`."""
@@ -71,5 +89,19 @@ def small_c_dir(small_policy, tmp_path_factory):
     root = tmp_path_factory.mktemp("small_c")
     onnx_path = root / "policy.onnx"
     export_policy(small_policy, onnx_path, n_verify=512)
+    generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
+    return onnx_path, root / "c"
+
+
+@pytest.fixture(scope="session")
+def apollo_c_dir(tmp_path_factory):
+    """The shipped policy exported to ONNX and generated to C (float), for the certify tests."""
+    from rpod.export.codegen import generate
+    from rpod.export.onnx_export import export_policy
+    from rpod.paths import DEFAULT_POLICY
+
+    root = tmp_path_factory.mktemp("apollo_cert")
+    onnx_path = root / "policy.onnx"
+    export_policy(DEFAULT_POLICY, onnx_path, n_verify=256)
     generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
     return onnx_path, root / "c"
