@@ -1,0 +1,171 @@
+"""The Cortex-M targets of processor-in-the-loop runs: compiler flags, QEMU boards, firmware and its sizes.
+
+`build_firmware` compiles a generated controller directory with c_runtime/targets/pil_main.c (the serial
+step loop), startup_cortexm.c and mps2.ld into one ELF per target, with `-fstack-usage`, and reads back
+what the report needs: the call sites of the step function (for the instruction-count plugin), the
+controller's own section sizes (arm-none-eabi-size of its object file) and the firmware's, and the static
+stack use of the step function. `build_plugin` compiles the QEMU TCG plugin that counts instructions
+(c_runtime/targets/pil_icount_plugin.c) with the host C compiler.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rpod.config import REPO_ROOT
+from rpod.errors import RpodError
+from rpod.sil.cbuild import CBuildError, CInfo, find_compiler
+
+TARGET_DIR = REPO_ROOT / "c_runtime" / "targets"
+# The flight flags of cbuild.FLIGHT_FLAGS plus the strict warnings the harness is held to.
+TARGET_CFLAGS = ("-O2", "-std=c99", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror")
+ARM_TOOLS = ("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-objdump", "qemu-system-arm")
+
+
+class PilError(RpodError):
+    """Unusable input or a missing tool for a processor-in-the-loop run."""
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    cpu_flags: tuple[str, ...]
+    machine: str            # QEMU board
+    clock_hz: float         # flight-computer clock assumed for the time estimate
+    fpu: str
+    board_clock_hz: float = 25e6  # QEMU's MPS2 SYSCLK: SysTick (processor clock) tick rate
+
+
+TARGETS: dict[str, Target] = {
+    "cortex-m7": Target("cortex-m7", ("-mcpu=cortex-m7", "-mthumb", "-mfpu=fpv5-d16", "-mfloat-abi=hard"),
+                        "mps2-an500", 216e6, "FPv5, double-precision FPU (fpv5-d16), hard-float ABI"),
+    "cortex-m4f": Target("cortex-m4f", ("-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"),
+                         "mps2-an386", 168e6, "FPv4, single-precision FPU (fpv4-sp-d16), hard-float ABI"),
+    "cortex-m3": Target("cortex-m3", ("-mcpu=cortex-m3", "-mthumb"), "mps2-an385", 72e6,
+                        "no FPU: soft float (libgcc)"),
+}
+
+
+def get_target(name: str) -> Target:
+    if name not in TARGETS:
+        raise PilError(f"unknown target '{name}' (choose from {', '.join(TARGETS)})")
+    return TARGETS[name]
+
+
+def check_tools() -> None:
+    missing = [t for t in ARM_TOOLS if shutil.which(t) is None]
+    if missing:
+        raise PilError(f"processor-in-the-loop needs {', '.join(missing)} on PATH "
+                       f"(Debian: apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+
+
+def _run(cmd: list[str], what: str) -> str:
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise PilError(f"{what} failed:\n{(r.stderr or r.stdout).strip()}")
+    return r.stdout
+
+
+@dataclass
+class Firmware:
+    target: Target
+    elf: Path
+    call_sites: list[tuple[int, int]]        # (address of `bl <step>`, address after it)
+    sizes_controller: dict[str, int]         # .text/.rodata/.data/.bss of the controller object
+    sizes_firmware: dict[str, int]           # the same for the whole ELF
+    stack_usage: list[dict] = field(default_factory=list)   # -fstack-usage lines of the controller
+    compile_flags: list[str] = field(default_factory=list)
+
+    @property
+    def step_static_stack(self) -> int | None:
+        """Bytes of the step function's frame per -fstack-usage; None if a callee is not inlined
+        (then the frame alone is not the worst case: see `stack_usage`)."""
+        if len(self.stack_usage) != 1 or self.stack_usage[0]["kind"] != "static":
+            return None
+        return int(self.stack_usage[0]["bytes"])
+
+
+_SECTION_GROUPS = (".text", ".rodata", ".data", ".bss")
+
+
+def section_sizes(path: Path) -> dict[str, int]:
+    """Bytes per section group (.text*, .rodata*, .data*, .bss*) from `arm-none-eabi-size -A`."""
+    out = _run(["arm-none-eabi-size", "-A", "-d", str(path)], f"arm-none-eabi-size {path.name}")
+    sizes = dict.fromkeys(_SECTION_GROUPS, 0)
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[1].isdigit():
+            name = parts[0]
+            for g in _SECTION_GROUPS:
+                if name == g or name.startswith(g + "."):
+                    sizes[g] += int(parts[1])
+    return sizes
+
+
+def _stack_usage(su: Path) -> list[dict]:
+    rows = []
+    for line in su.read_text().splitlines():
+        loc, nbytes, kind = line.rsplit("\t", 2) if line.count("\t") >= 2 else (line, "0", "?")
+        rows.append({"function": loc.rsplit(":", 1)[-1], "bytes": int(nbytes), "kind": kind})
+    return rows
+
+
+def _call_sites(elf: Path, step: str) -> list[tuple[int, int]]:
+    dis = _run(["arm-none-eabi-objdump", "-d", "--disassemble=measured_step", str(elf)], "objdump of the firmware")
+    sites = []
+    lines = [ln for ln in dis.splitlines() if re.match(r"^\s+[0-9a-f]+:\s", ln)]
+    for i, ln in enumerate(lines):
+        if re.search(rf"\sbl\s+[0-9a-f]+\s+<{re.escape(step)}>", ln):
+            here = int(ln.split(":")[0], 16)
+            after = int(lines[i + 1].split(":")[0], 16)
+            sites.append((here, after))
+    if not sites:
+        raise PilError(f"{elf.name}: no call of {step} found in measured_step (inlined?)")
+    return sites
+
+
+def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[str, ...] = ()) -> Firmware:
+    """Compile the PIL firmware of the controller in `info.c_dir` for `target` into `work`."""
+    check_tools()
+    work.mkdir(parents=True, exist_ok=True)
+    cc = ["arm-none-eabi-gcc", *target.cpu_flags, *TARGET_CFLAGS, *extra_cflags]
+    defs = [f'-DPIL_HEADER="{info.prefix}.h"', f"-DPIL_STEP={info.prefix}_step", f"-DPIL_N_IN={info.n_in}",
+            f"-DPIL_N_OUT={info.n_out}", f"-DPIL_REAL={info.ctype}"]
+    objs = []
+    ctrl_obj = None
+    for src in info.sources:  # the flight code as generated, each source its own object (for its sizes)
+        obj = work / f"{src.stem}.o"
+        _run(cc + ["-fstack-usage", "-I", str(info.c_dir), "-c", str(src), "-o", str(obj)],
+             f"arm-none-eabi-gcc ({target.name}) of {src.name}")
+        objs.append(obj)
+        if src.stem == info.prefix:
+            ctrl_obj = obj
+    for src in ("pil_main.c", "startup_cortexm.c"):
+        obj = work / f"{Path(src).stem}.o"
+        _run(cc + defs + ["-I", str(info.c_dir), "-c", str(TARGET_DIR / src), "-o", str(obj)],
+             f"arm-none-eabi-gcc ({target.name}) of {src}")
+        objs.append(obj)
+    elf = work / f"pil-{target.name}.elf"
+    _run(cc + ["--specs=rdimon.specs", "-nostartfiles", "-T", str(TARGET_DIR / "mps2.ld"), *map(str, objs),
+               "-o", str(elf)], f"linking the {target.name} firmware")
+    assert ctrl_obj is not None  # inspect_dir guarantees <prefix>.c
+    su = ctrl_obj.with_suffix(".su")
+    return Firmware(target, elf, _call_sites(elf, f"{info.prefix}_step"), section_sizes(ctrl_obj),
+                    section_sizes(elf), _stack_usage(su) if su.is_file() else [], cc)
+
+
+def build_plugin(work: Path) -> Path:
+    """The instruction-counting TCG plugin, compiled for the host."""
+    work.mkdir(parents=True, exist_ok=True)
+    so = work / "pil_icount_plugin.so"
+    try:
+        cc = find_compiler()
+    except CBuildError as exc:
+        raise PilError(str(exc)) from None
+    _run(cc + ["-O2", "-shared", "-fPIC", "-Wall", "-Wextra", "-Werror", str(TARGET_DIR / "pil_icount_plugin.c"),
+               "-o", str(so)], "compiling the QEMU instruction-count plugin")
+    return so
