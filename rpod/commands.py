@@ -280,3 +280,49 @@ def _reg_optimal(sub: argparse._SubParsersAction, common: Callable) -> None:
 
 
 REGISTER.append(_reg_optimal)
+
+
+def cmd_pil(args: argparse.Namespace) -> dict:
+    """Processor in the loop on one or more emulated Cortex-M targets (see rpod.sil.pil)."""
+    from pathlib import Path
+
+    from rpod.cli import write_json
+    from rpod.fileio import write_text_atomic
+    from rpod.sil.pil import run_pil, summary_lines, table_markdown
+    from rpod.sil.pil_target import PilError
+
+    targets = list(dict.fromkeys(args.target or ["cortex-m7"]))
+    results = []
+    try:
+        for t in targets:
+            results.append(run_pil(args.c_dir, t, runs=args.runs, seed=args.seed,
+                                   log=None if args.quiet else (lambda s: print(s, flush=True))))
+    except PilError as exc:
+        raise CommandError(str(exc)) from None
+    for r in results:
+        print("\n".join(summary_lines(r)))
+    table = table_markdown(results)
+    print(table, end="")
+    out = {"targets": results, "pass": all(r["pass"] for r in results),
+           "failed": [f"{r['target']}.{k}" for r in results for k in r["failed"]], "table_md": table}
+    if args.out:
+        write_json(Path(args.out) / "pil.json", out)
+        write_text_atomic(Path(args.out) / "pil.md", "# Processor in the loop\n\n" + table)
+        print(f"wrote {args.out}/pil.json, {args.out}/pil.md")
+    return out
+
+
+def _reg_pil(sub: argparse._SubParsersAction, common: Callable) -> None:
+    p = sub.add_parser("pil", help="processor in the loop: the generated C on emulated Cortex-M (QEMU) flies "
+                                   "docking runs; bit identity, instructions, stack, sizes")
+    p.add_argument("--target", action="append", choices=("cortex-m7", "cortex-m4f", "cortex-m3"),
+                   help="target (repeat for several; default: cortex-m7)")
+    p.add_argument("--c-dir", default="build/apollo/c", help="generated C directory (default: %(default)s)")
+    p.add_argument("--runs", type=int, default=20, help="docking runs from the testing range (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--out", help="write pil.json and pil.md (the per-target table) here")
+    common(p)
+    p.set_defaults(func=cmd_pil)
+
+
+REGISTER.append(_reg_pil)

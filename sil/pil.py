@@ -207,8 +207,11 @@ def _dist(v: np.ndarray) -> dict:
 def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20, seed: int = 2026,
             scenario: Scenario | None = None, work_dir: str | os.PathLike | None = None,
             max_time_s: float | None = None, range_name: str = "test",
-            log: Callable[[str], None] | None = None) -> dict:
-    """Fly `runs` docking runs with the controller in c_dir running on `target` under QEMU."""
+            log: Callable[[str], None] | None = None, extra_cflags: tuple[str, ...] = ()) -> dict:
+    """Fly `runs` docking runs with the controller in c_dir running on `target` under QEMU.
+
+    extra_cflags go to the target compiler only (an experiment such as -ffp-contract=fast shows up as
+    actions that differ from the host build)."""
     say = log or (lambda s: None)
     tgt: Target = get_target(target)
     if runs <= 0:
@@ -223,7 +226,7 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
     with tempfile.TemporaryDirectory(prefix="rpod-pil-build-") as tmp:
         work = Path(work_dir) if work_dir is not None else Path(tmp)
         t = time.perf_counter()
-        fw = build_firmware(info, tgt, work / tgt.name)
+        fw = build_firmware(info, tgt, work / tgt.name, tuple(extra_cflags))
         plugin = build_plugin(work)
         timings["build_s"] = time.perf_counter() - t
         say(f"{tgt.name}: firmware {fw.elf.name} for {tgt.machine} ({', '.join(tgt.cpu_flags)}), "

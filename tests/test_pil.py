@@ -1,0 +1,84 @@
+"""Processor in the loop: the generated controller flies docking runs on an emulated Cortex-M7 (QEMU)."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from rpod.sil.pil_target import ARM_TOOLS
+
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(any(shutil.which(t) is None for t in ARM_TOOLS),
+                                 reason="needs gcc-arm-none-eabi, libnewlib-arm-none-eabi and qemu-system-arm")]
+
+# 13-130-88-60-6: multiply-adds per call of the shipped architecture (small_c_dir has it too)
+MACS = 13 * 130 + 130 * 88 + 88 * 60 + 60 * 6
+
+
+@pytest.fixture(scope="module")
+def pil_m7(small_c_dir, sc, tmp_path_factory):
+    from rpod.sil.pil import run_pil
+
+    _, c_dir = small_c_dir
+    return run_pil(c_dir, "cortex-m7", runs=3, seed=7, scenario=sc, work_dir=tmp_path_factory.mktemp("pil"))
+
+
+def test_pil_flies_runs_bit_identical_to_the_host(pil_m7):
+    r = pil_m7
+    assert r["pass"], r["failed"]
+    assert r["mismatches"] == 0 and r["calls"] == r["probe_calls"] + r["closed_loop_calls"]
+    # whole runs flew through the target: at least one control step per run, up to the 250 s limit
+    assert 3 <= r["closed_loop_calls"] <= 3 * 250
+    cl = r["closed_loop"]
+    assert cl["outcome_mismatches"] == 0 and cl["length_mismatches"] == 0 and cl["max_state_dev"] == 0.0
+    # the probes reached the error path (NaN/Inf inputs) and the envelope warning as well as OK
+    assert {"-1", "0"} <= set(r["probe_status_counts"])
+
+
+def test_pil_instruction_count_and_stack_are_plausible(pil_m7):
+    r = pil_m7
+    i = r["instructions_per_call"]
+    # no FMA (-ffp-contract=off): a multiply and an add per multiply-accumulate at least
+    assert i["min"] >= 2 * MACS
+    # the count does not depend on the data on the normal path (branch-free kernels) ...
+    assert i["max"] - i["min"] < 0.01 * i["min"]
+    # ... and an early error return costs far less than a full evaluation
+    assert r["instructions_per_call_all_calls"]["min"] < 0.05 * i["min"]
+    # the independent SysTick count under -icount agrees within one 40-instruction tick
+    assert r["checks"]["systick_agrees"] and r["systick_crosscheck"]["max_abs_dev_instructions"] <= 40
+    s = r["stack"]
+    # painted bytes and the static frame agree to a few words (the frame includes alignment padding)
+    assert s["fstack_usage_step_bytes"] is not None
+    assert abs(s["painted_max_bytes"] - s["fstack_usage_step_bytes"]) <= 16
+    z = r["sizes_controller"]
+    n_weights = MACS + 130 + 88 + 60 + 6
+    assert z[".rodata"] >= 4 * n_weights and z[".data"] == 0 and z[".bss"] == 0  # weights const, no globals
+
+
+def test_pil_reports_a_target_that_differs_from_the_host(small_c_dir, sc, tmp_path):
+    """Not vacuous: let the target compiler fuse multiply-adds (vfma) and the bit check must fail."""
+    from rpod.sil.pil import run_pil
+
+    _, c_dir = small_c_dir
+    r = run_pil(c_dir, "cortex-m7", runs=1, seed=7, scenario=sc, work_dir=tmp_path, max_time_s=3.0,
+                extra_cflags=("-ffp-contract=fast",))
+    assert not r["pass"] and "bit_identical" in r["failed"]
+    assert r["mismatches"] > 0
+    ex = r["mismatch_examples"][0]
+    assert len(ex["input"]) == 13 and ex["target_out"] != ex["host_out"]
+    # the reported input reproduces the difference on the host build
+    from rpod.sil.controllers import CController
+
+    out, status = CController(c_dir).run(np.array([ex["input"]], dtype=np.float32))
+    assert out[0].tolist() == ex["host_out"] and int(status[0]) == ex["host_status"]
+
+
+def test_pil_rejects_bad_input(small_c_dir, tmp_path):
+    from rpod.sil.pil import run_pil
+    from rpod.sil.pil_target import PilError
+
+    _, c_dir = small_c_dir
+    with pytest.raises(PilError, match="unknown target"):
+        run_pil(c_dir, "cortex-a53")
+    with pytest.raises(PilError, match="not a directory"):
+        run_pil(tmp_path / "missing", "cortex-m7")
