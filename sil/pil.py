@@ -207,14 +207,17 @@ def _dist(v: np.ndarray) -> dict:
 def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20, seed: int = 2026,
             scenario: Scenario | None = None, work_dir: str | os.PathLike | None = None,
             max_time_s: float | None = None, range_name: str = "test",
-            log: Callable[[str], None] | None = None, extra_cflags: tuple[str, ...] = ()) -> dict:
+            log: Callable[[str], None] | None = None, extra_cflags: tuple[str, ...] = (),
+            vectors: np.ndarray | None = None) -> dict:
     """Fly `runs` docking runs with the controller in c_dir running on `target` under QEMU.
 
-    extra_cflags go to the target compiler only (an experiment such as -ffp-contract=fast shows up as
-    actions that differ from the host build)."""
+    With `vectors` (n, n_in) instead, no plant: those inputs only (open loop, for a controller that is not
+    a docking policy; `runs` is ignored). extra_cflags go to the target compiler only (an experiment such
+    as -ffp-contract=fast shows up as actions that differ from the host build)."""
     say = log or (lambda s: None)
     tgt: Target = get_target(target)
-    if runs <= 0:
+    closed = vectors is None
+    if closed and runs <= 0:
         raise PilError(f"runs must be positive, got {runs}")
     sc = scenario if scenario is not None else load_scenario()
     try:
@@ -235,12 +238,12 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
         session = PilSession(fw, info, plugin, work / tgt.name)
         try:
             ctrl = PilController(session, host)
-            probes = probe_states(sc, seed)
+            probes = probe_states(sc, seed) if closed else np.asarray(vectors)
             _, probe_status = ctrl.run(probes)
             n_probe = ctrl.calls
-            x0 = initial_states(sc, range_name, runs, seed)
+            x0 = initial_states(sc, range_name, runs, seed) if closed else None
             t_max = sc.test_episode_s if max_time_s is None else float(max_time_s)
-            res_pil = simulate(ctrl, x0, sc, t_max)
+            res_pil = simulate(ctrl, x0, sc, t_max) if closed else None
         except BaseException:
             session.close(kill=True)
             raise
@@ -249,7 +252,7 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
     say(f"{tgt.name}: {ctrl.calls} calls on the target in {timings['pil_s']:.1f} s, "
         f"{ctrl.mismatches} differing from the host build")
     t = time.perf_counter()
-    res_sil = simulate(host, x0, sc, t_max)
+    res_sil = simulate(host, x0, sc, t_max) if closed else None
     timings["sil_s"] = time.perf_counter() - t
 
     ticks = np.concatenate(ctrl.ticks) if ctrl.ticks else np.zeros(0, np.int64)
@@ -262,31 +265,40 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
     if checks["every_call_counted"] and len(counts_a):
         tick_dev = float(np.max(np.abs(ticks * ns_per_tick - counts_a)))
         checks["systick_agrees"] = tick_dev <= ns_per_tick
-    mism = (res_pil.docked != res_sil.docked) | (res_pil.collided != res_sil.collided)
-    checks["outcomes_match_sil"] = bool(mism.sum() == 0 and np.array_equal(res_pil.lengths, res_sil.lengths))
-    both = np.isfinite(res_pil.states) & np.isfinite(res_sil.states)
-    max_dev = float(np.max(np.abs(np.where(both, res_pil.states - res_sil.states, 0.0))))
-    checks["trajectories_identical"] = max_dev == 0.0
-    loop_counts = counts_a[n_probe:] if len(counts_a) == ctrl.calls else counts_a
+    closed_loop = None
+    if closed:
+        mism = (res_pil.docked != res_sil.docked) | (res_pil.collided != res_sil.collided)
+        checks["outcomes_match_sil"] = bool(mism.sum() == 0 and np.array_equal(res_pil.lengths, res_sil.lengths))
+        both = np.isfinite(res_pil.states) & np.isfinite(res_sil.states)
+        max_dev = float(np.max(np.abs(np.where(both, res_pil.states - res_sil.states, 0.0))))
+        checks["trajectories_identical"] = max_dev == 0.0
+        closed_loop = {
+            "docked_pil": int(res_pil.docked.sum()), "docked_sil": int(res_sil.docked.sum()),
+            "collided_pil": int(res_pil.collided.sum()), "collided_sil": int(res_sil.collided.sum()),
+            "outcome_mismatches": int(mism.sum()),
+            "length_mismatches": int(np.sum(res_pil.lengths != res_sil.lengths)),
+            "max_state_dev": max_dev,
+        }
+    # instructions of a full evaluation: closed-loop calls, or (open loop) the calls with a valid status
+    if len(counts_a) != ctrl.calls:
+        loop_counts = counts_a
+    elif closed:
+        loop_counts = counts_a[n_probe:]
+    else:
+        loop_counts = counts_a[np.asarray(probe_status) >= 0]
     instr = _dist(loop_counts)
     instr_all = _dist(counts_a)
     per_call_s = (instr["max"] / tgt.clock_hz) if instr["max"] is not None else None
     result = {
         "target": tgt.name, "machine": tgt.machine, "fpu": tgt.fpu, "cpu_flags": list(tgt.cpu_flags),
         "compile": fw.compile_flags, "c_dir": str(info.c_dir), "prefix": info.prefix, "precision": info.precision,
-        "runs": int(runs), "range": range_name, "seed": int(seed), "max_time_s": t_max,
+        "runs": int(runs) if closed else 0, "range": range_name if closed else None, "seed": int(seed), "max_time_s": t_max,
         "scenario": sc.name, "scenario_hash": sc.hash,
         "calls": int(ctrl.calls), "probe_calls": int(n_probe), "closed_loop_calls": int(ctrl.calls - n_probe),
         "mismatches": int(ctrl.mismatches), "mismatch_examples": ctrl.examples,
         "status_counts": {str(k): v for k, v in sorted(ctrl.status_counts.items())},
         "probe_status_counts": {str(int(k)): int(v) for k, v in zip(*np.unique(probe_status, return_counts=True))},
-        "closed_loop": {
-            "docked_pil": int(res_pil.docked.sum()), "docked_sil": int(res_sil.docked.sum()),
-            "collided_pil": int(res_pil.collided.sum()), "collided_sil": int(res_sil.collided.sum()),
-            "outcome_mismatches": int(mism.sum()),
-            "length_mismatches": int(np.sum(res_pil.lengths != res_sil.lengths)),
-            "max_state_dev": max_dev,
-        },
+        "closed_loop": closed_loop,
         "instructions_per_call": instr,
         "instructions_per_call_all_calls": instr_all,
         "instruction_method": ("QEMU TCG plugin pil_icount_plugin.so: guest instructions executed from the "
@@ -319,12 +331,13 @@ def table_markdown(results: list[dict]) -> str:
     for r in results:
         i, s, z, cl = r["instructions_per_call"], r["stack"], r["sizes_controller"], r["closed_loop"]
         su = s["fstack_usage_step_bytes"]
+        docked = f"{cl['docked_pil']} / {cl['docked_sil']} of {r['runs']}" if cl else "open loop only"
         rows.append(
             f"| {r['target']} ({r['machine']}) | {i['min']:,} / {i['median']:,.0f} / {i['max']:,} | "
             f"{r['time_per_call_us_lower_bound']:.0f} us at {r['clock_hz'] / 1e6:.0f} MHz | "
             f"{s['painted_max_bytes']} / {su if su is not None else 'n/a'} | {z['.text']} | {z['.rodata']} | "
             f"{z['.data']} | {z['.bss']} | {r['calls'] - r['mismatches']} / {r['calls']} | "
-            f"{cl['docked_pil']} / {cl['docked_sil']} of {r['runs']} |")
+            f"{docked} |")
     notes = [
         "",
         "Instructions: counted by a QEMU TCG plugin (c_runtime/targets/pil_icount_plugin.c) from the first "
@@ -340,9 +353,11 @@ def table_markdown(results: list[dict]) -> str:
 def summary_lines(r: dict) -> list[str]:
     i, cl = r["instructions_per_call"], r["closed_loop"]
     ok = "PASS" if r["pass"] else "FAIL: " + ", ".join(r["failed"])
-    return [f"{r['target']} ({r['machine']}): {r['calls']} calls, {r['mismatches']} differ from the host build; "
-            f"docked PIL {cl['docked_pil']} / SIL {cl['docked_sil']} of {r['runs']}, "
+    loop = (f"docked PIL {cl['docked_pil']} / SIL {cl['docked_sil']} of {r['runs']}, "
             f"{cl['outcome_mismatches']} outcome mismatches, max state deviation {cl['max_state_dev']:.3g}; "
+            if cl else "open loop only; ")
+    return [f"{r['target']} ({r['machine']}): {r['calls']} calls, {r['mismatches']} differ from the host build; "
+            f"{loop}"
             f"{i['median']:,.0f} instructions per call (max {i['max']:,}), "
             f">= {r['time_per_call_us_lower_bound']:.0f} us at {r['clock_hz'] / 1e6:.0f} MHz; "
             f"stack {r['stack']['painted_max_bytes']} B; {ok}"]
