@@ -15,7 +15,7 @@ Measured per call on the target:
     states, no FPU/divider latencies, no pipeline stalls).
   - cross-check: SysTick (processor clock) ticks around the call under `-icount shift=0` (1 ns of virtual
     time per instruction, 40 ns per tick of the boards' 25 MHz clock): ticks * 40 must agree with the
-    plugin's count within one tick.
+    plugin's count within one tick plus the few instructions of the window that are not the step's.
   - stack: bytes written below the caller's stack pointer, by stack painting (pil_main.c); beside it the
     static frame size from -fstack-usage.
 """
@@ -43,6 +43,7 @@ from rpod.sil.pil_target import Firmware, PilError, Target, build_firmware, buil
 MAX_BATCH = 65535
 MISMATCH_EXAMPLES = 20
 BOOT_TIMEOUT_S = 30.0
+SYSTICK_SLACK_INSTR = 8  # instructions inside the SysTick window that are not the step's (reads, bl)
 
 
 # ------------------------------------------------------------------------------------------ session
@@ -264,7 +265,8 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
     tick_dev = None
     if checks["every_call_counted"] and len(counts_a):
         tick_dev = float(np.max(np.abs(ticks * ns_per_tick - counts_a)))
-        checks["systick_agrees"] = tick_dev <= ns_per_tick
+        # one tick of quantisation plus the few instructions between the two SysTick reads besides the step
+        checks["systick_agrees"] = tick_dev <= ns_per_tick + SYSTICK_SLACK_INSTR
     closed_loop = None
     if closed:
         mism = (res_pil.docked != res_sil.docked) | (res_pil.collided != res_sil.collided)

@@ -164,7 +164,7 @@ def _md_subject(name: str, res: dict) -> list[str]:
         lines += ["", f"MISRA C:2012 findings per rule (deviations file: {m['details']['deviations_file'] or 'none'})",
                   "", "| rule | category | findings | where (file: lines) | rule summary (ours) |", "|---|---|---|---|---|"]
         for r in m["details"]["rules"]:
-            where = "; ".join(f"{f}: {', '.join(map(str, sorted(set(ls)))[:12])}"
+            where = "; ".join(f"{f}: {', '.join(str(v) for v in sorted(set(ls))[:12])}"
                               + (" ..." if len(set(ls)) > 12 else "") for f, ls in r["where"].items())
             lines.append(f"| {r['rule']} | {r['category']} | {r['count']} | {where} | {r['summary']} |")
     for c in ("coverage", "clang_tidy", "gcc_fanalyzer", "cppcheck", "strict_warnings", "asan_ubsan", "valgrind",

@@ -44,8 +44,8 @@ def test_pil_instruction_count_and_stack_are_plausible(pil_m7):
     assert i["max"] - i["min"] < 0.01 * i["min"]
     # ... and an early error return costs far less than a full evaluation
     assert r["instructions_per_call_all_calls"]["min"] < 0.05 * i["min"]
-    # the independent SysTick count under -icount agrees within one 40-instruction tick
-    assert r["checks"]["systick_agrees"] and r["systick_crosscheck"]["max_abs_dev_instructions"] <= 40
+    # the independent SysTick count under -icount agrees within one 40-instruction tick (+ the reads)
+    assert r["checks"]["systick_agrees"] and r["systick_crosscheck"]["max_abs_dev_instructions"] <= 48
     s = r["stack"]
     # painted bytes and the static frame agree to a few words (the frame includes alignment padding)
     assert s["fstack_usage_step_bytes"] is not None
