@@ -2,12 +2,15 @@
 #   make pipeline   export, codegen, compile, SIL and benchmark the shipped policy (build/apollo/)
 #   make test       the test suite
 #   make bench      latency benchmarks (pytest-benchmark JSON + the native C bench)
+#   make verify-c   qualification gate of the generated C (MISRA, analyzers, coverage, sanitizers, fuzzing,
+#                   Cortex-M targets, planted defects): build/verify-c/report.{md,json}; fails on a failed check
+#   make pil        processor in the loop: 20 docking runs on Cortex-M7, M4F and M3 under QEMU (build/pil/)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.rpod-installed
 
-.PHONY: setup test lint pipeline bench train clean
+.PHONY: setup test lint pipeline bench train verify-c pil clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +32,15 @@ pipeline: $(STAMP)
 bench: $(STAMP)
 	mkdir -p build
 	$(BIN)/python -m pytest benchmarks -q --benchmark-only --benchmark-json=build/bench.json -p no:cacheprovider
+
+verify-c: $(STAMP)
+	$(BIN)/python -m rpod.sil.verify_c --out build/verify-c
+
+pil: $(STAMP)
+	$(BIN)/rpod export --policy models/apollo/policy.pt --out build/apollo/policy.onnx --quiet
+	$(BIN)/rpod codegen build/apollo/policy.onnx --out build/apollo/c --quiet
+	$(BIN)/rpod pil --target cortex-m7 --target cortex-m4f --target cortex-m3 --runs 20 --c-dir build/apollo/c \
+		--out build/pil
 
 train: $(STAMP)
 	$(BIN)/rpod train --config configs/apollo.toml --out runs/apollo --seed 1

@@ -4,11 +4,12 @@
 * a foreign test MLP that no training produced: a random ONNX model 6 -> 32 ReLU -> 20 ReLU -> 4 written
   with onnx.helper (MatMul + Add and Gemm, no rpod metadata), so that the checks are not tuned to one
   network;
-* test vectors per controller (written to vectors.npz beside the C): ordinary inputs (for the policy the
-  testing and training ranges, states visited in closed loop, states outside the envelope and with the
-  quaternion negated; for the foreign MLP normal draws at several scales) and a bad-input set (NaN and
-  +-Inf in every position, FLT_MAX, 1e30, subnormals, signed zeros), with the expected outputs of
-  ONNX Runtime on the same model.
+* test vectors per controller (written to <name>-vectors.npz beside the C): ordinary inputs (for the
+  policy the testing and training ranges, states visited in closed loop, states outside the envelope and
+  with the quaternion negated; for the foreign MLP normal draws at several scales) and a bad-input set
+  (NaN and +-Inf in every position, +-FLT_MAX in every pair of positions, which overflows inside the
+  network, FLT_MAX / 1e30 / subnormals / signed zeros everywhere), with the expected outputs of ONNX
+  Runtime on the same model.
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def foreign_model(path: Path, seed: int = 10) -> Path:
 
 
 def bad_inputs(base: np.ndarray) -> np.ndarray:
-    """NaN, +Inf, -Inf in every position of `base`; FLT_MAX, -FLT_MAX, 1e30 everywhere; subnormals, zeros."""
+    """NaN, +Inf, -Inf in every position of `base`; FLT_MAX, -FLT_MAX, 1e30 everywhere; subnormals, zeros;
+    +-FLT_MAX in every pair of positions."""
     n = base.shape[0]
     rows = []
     for v in (np.nan, np.inf, -np.inf):
@@ -86,9 +88,12 @@ def bad_inputs(base: np.ndarray) -> np.ndarray:
     tiny = np.finfo(np.float32).smallest_subnormal
     for v in (fmax, -fmax, 1e30, -1e30, tiny, -tiny, 0.0, -0.0):
         rows.append(np.full(n, v))
-    x = base.copy()
-    x[0] = fmax
-    rows.append(x)
+    for i in range(n):  # pairs of +-FLT_MAX: products and sums inside the network overflow
+        for j in range(i + 1, n):
+            for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                x = base.copy()
+                x[i], x[j] = si * fmax, sj * fmax
+                rows.append(x)
     return np.asarray(rows, dtype=np.float32)
 
 

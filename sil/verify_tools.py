@@ -132,6 +132,7 @@ def _driver_defs(info: CInfo) -> list[str]:
 
 
 def build_driver(info: CInfo, cc: list[str], exe: Path) -> tuple[bool, str]:
+    exe.parent.mkdir(parents=True, exist_ok=True)
     r = _sh(cc + _driver_defs(info) + [f"-I{info.c_dir}", str(DRIVER), *map(str, info.sources), "-o", str(exe)])
     return r.returncode == 0, _txt(r.stderr)
 
@@ -264,6 +265,7 @@ def check_fuzz(info: CInfo, work: Path, runs: int = 30000, limits: list[float] |
         defs.append("-DFUZZ_LIMITS={" + ",".join(f"{float(v)!r}f" for v in limits) + "}")
     if info.precision != "float":
         return _result("libfuzzer", False, "not run: the harness (fuzz_step.c) is for float controllers")
+    work.mkdir(parents=True, exist_ok=True)
     exe = work / "fuzz_step"
     r = _sh(["clang", "-g", "-O1", *FP, "-fsanitize=fuzzer,address,undefined", "-fno-sanitize-recover=all",
              f"-I{info.c_dir}", *defs, str(FUZZ_HARNESS), *map(str, info.sources), "-o", str(exe)])
