@@ -85,6 +85,7 @@ VARIANTS = {  # name -> (outputs per pass, PROTO_ASM, description)
     "block8": (8, 0, "8 outputs per pass, packed weights, C"),
     "block8-vldm": (8, 1, "8 per pass, inline asm: vldm + vmul + vadd"),
     "block8-vmla": (8, 2, "8 per pass, inline asm: vldm + vmla (chained, not fused)"),
+    "block8-lanes": (8, 3, "8 per pass, C over lanes (#pragma GCC unroll 8)"),
 }
 
 

@@ -347,7 +347,8 @@ def table_markdown(results: list[dict]) -> str:
         "with SysTick under `-icount shift=0`. QEMU is not cycle accurate: the time column assumes one "
         "instruction per cycle and is a lower bound. Sizes: the controller's object file "
         "(arm-none-eabi-size). Stack: painting below the caller's stack pointer (max over all calls) and the "
-        "step function's frame from -fstack-usage.",
+        "step function's frame from -fstack-usage (on Cortex-M3 painting also sees the frames of libgcc's "
+        "soft-float routines, which -fstack-usage of the controller's object does not).",
     ]
     return "\n".join(rows + notes) + "\n"
 

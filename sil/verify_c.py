@@ -77,7 +77,10 @@ def make_subjects(out: Path, policy: Path, say: Callable[[str], None]) -> list[S
 def check_misra(info: CInfo) -> dict:
     if (m := vt._missing("misra", "cppcheck")) is not None:
         return m
-    findings = run_misra(info.c_dir, list(info.sources))
+    # the headers also on their own: rules checked on raw tokens (8.14 restrict, ...) see only the file
+    # cppcheck was given, not what it includes (the bench's header is test tooling, not flight code)
+    headers = [h for h in sorted(info.c_dir.glob("*.h")) if not h.name.startswith("bench")]
+    findings = run_misra(info.c_dir, list(info.sources), headers)
     devs, dev_file = load_deviations(info.c_dir)
     bad, accepted = apply_deviations(findings, devs, "misra", info.c_dir)
     stale = [d for d in devs if d["tool"] == "misra" and not d["_matched"].get("misra")]

@@ -103,10 +103,16 @@ def apply_deviations(findings: list[dict], devs: list[dict], tool: str, c_dir: P
     return bad, ok
 
 
-def run_misra(c_dir: Path, sources: list[Path]) -> list[dict]:
-    """cppcheck --addon=misra on each source (its headers included): findings as dicts."""
+# Rules the addon checks on the raw tokens of the file it was given (not of what that file includes).
+RAW_TOKEN_RULES = frozenset({"3.1", "3.2", "4.1", "4.2", "7.1", "7.3", "8.14", "15.6", "16.3", "17.6"})
+
+
+def run_misra(c_dir: Path, sources: list[Path], headers: list[Path] = ()) -> list[dict]:
+    """cppcheck --addon=misra on each source (its headers included), and on each header alone for the
+    raw-token rules only (a header alone would give false 2.5 "unused macro" findings): findings as dicts."""
     findings = []
-    for src in sources:
+    for src in [*sources, *headers]:
+        alone = src in headers
         r = subprocess.run(["cppcheck", "--addon=misra", "--std=c99", "--quiet", f"-I{c_dir}",
                             "--template={file}:{line}:{column}:{severity}:{id}:{message}", str(src)],
                            capture_output=True, text=True, timeout=900)
@@ -114,7 +120,8 @@ def run_misra(c_dir: Path, sources: list[Path]) -> list[dict]:
             raise RpodError(f"cppcheck --addon=misra failed on {src}: {r.stdout.strip()[-500:]}")
         for line in r.stderr.splitlines():
             m = _LINE.match(line)
-            if m and m["id"].startswith("misra-c2012-"):
+            if m and m["id"].startswith("misra-c2012-") and \
+                    (not alone or m["id"][len("misra-c2012-"):] in RAW_TOKEN_RULES):
                 findings.append({"file": Path(m["file"]).name, "line": int(m["line"]), "col": int(m["col"]),
                                  "rule": m["id"][len("misra-c2012-"):]})
     uniq = {(f["file"], f["line"], f["col"], f["rule"]): f for f in findings}

@@ -23,7 +23,7 @@
 #define PROTO_BLOCK 8
 #endif
 /* PROTO_ASM (block 8, Arm FPU builds only; the host always uses the C): 0 = C, 1 = vldm + vmul + vadd,
- * 2 = vldm + vmla (chained multiply-accumulate) */
+ * 2 = vldm + vmla (chained multiply-accumulate); 3 = C over lanes (vectorisable on the host) */
 #ifndef PROTO_ASM
 #define PROTO_ASM 0
 #endif
@@ -54,6 +54,37 @@ static inline void proto_dense_f(size_t n_in, size_t nb, const float *restrict x
         y[3] = a3;
         b += 4;
         y += 4;
+    }
+}
+#elif PROTO_ASM == 3
+/* y[8 nb] = b + x W for W packed [nb][n_in][8], written over lanes: gcc vectorises the lane loops on x86
+ * (SSE) and unrolls them into 8 register accumulators on Cortex-M; same order per output */
+static inline void proto_dense_f(size_t n_in, size_t nb, const float *restrict x, const float *restrict wp,
+                                 const float *restrict b, float *restrict y)
+{
+    size_t j;
+    size_t i;
+    size_t k;
+    for (j = 0u; j < nb; ++j) {
+        float a[8];
+#pragma GCC unroll 8
+        for (k = 0u; k < 8u; ++k) {
+            a[k] = b[k];
+        }
+        for (i = 0u; i < n_in; ++i) {
+            const float xi = x[i];
+#pragma GCC unroll 8
+            for (k = 0u; k < 8u; ++k) {
+                a[k] = a[k] + wp[k] * xi;
+            }
+            wp += 8;
+        }
+#pragma GCC unroll 8
+        for (k = 0u; k < 8u; ++k) {
+            y[k] = a[k];
+        }
+        b += 8;
+        y += 8;
     }
 }
 #else
