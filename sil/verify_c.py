@@ -121,7 +121,7 @@ def check_targets(subj: Subject, runs: int, work: Path, say: Callable[[str], Non
 
 def run_subject(subj: Subject, work: Path, fuzz_runs: int, pil_runs: int, say: Callable[[str], None]) -> dict:
     info = inspect_dir(subj.c_dir)
-    host = vt._host(subj, subj.c_dir)
+    host = vt.host_outputs(subj, subj.c_dir)
     steps: list[tuple[str, Callable[[], dict]]] = [
         ("misra", lambda: check_misra(info)),
         ("strict_warnings", lambda: vt.check_strict_build(info)),

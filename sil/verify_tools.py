@@ -199,7 +199,7 @@ def check_outputs(subj: Subject, info: CInfo, status: np.ndarray, out: np.ndarra
     return problems
 
 
-def _host(subj: Subject, c_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+def host_outputs(subj: Subject, c_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     from rpod.sil.controllers import CController
 
     c = CController(c_dir)

@@ -82,3 +82,11 @@ def test_pil_rejects_bad_input(small_c_dir, tmp_path):
         run_pil(c_dir, "cortex-a53")
     with pytest.raises(PilError, match="not a directory"):
         run_pil(tmp_path / "missing", "cortex-m7")
+
+
+def test_rpod_pil_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    from rpod.cli import main
+
+    assert main(["pil", "--runs", "0", "--c-dir", str(tmp_path), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rpod pil: error:")

@@ -76,7 +76,7 @@ def test_coverage_follows_the_vectors(foreign, tmp_path):
 @needs
 def test_runtime_checks_catch_planted_defects(foreign, tmp_path):
     subj, info = foreign
-    host = vt._host(subj, subj.c_dir)
+    host = vt.host_outputs(subj, subj.c_dir)
     for check in (vt.check_sanitizers, vt.check_valgrind):
         assert check(subj, info, tmp_path / "orig", host)["pass"]
     oob = plant(subj.c_dir, tmp_path, "oob_read")
