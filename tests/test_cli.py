@@ -69,7 +69,7 @@ def test_bad_inputs_are_refused_cleanly(tmp_path):
 
 def test_help_lists_every_command():
     r = rpod("--help")
-    for cmd in ("train", "ship", "mc", "export", "codegen", "sil", "pipeline", "optimal", "report"):
+    for cmd in ("train", "ship", "mc", "export", "codegen", "sil", "pipeline", "pil", "optimal", "report"):
         assert re.search(rf"^\s+{cmd}\s", r.stdout, flags=re.M), cmd
 
 
@@ -79,9 +79,12 @@ def test_every_user_facing_error_derives_from_rpod_error():
     from rpod.export.onnx_export import ExportError
     from rpod.export.onnx_graph import CodegenError
     from rpod.sil.cbuild import CBuildError
+    from rpod.sil.pil_target import PilError
+    from rpod.sil.verify_misra import DeviationError
     from rpod.train.checkpoint import CheckpointError
 
-    for cls in (ConfigError, CheckpointError, CBuildError, ExportError, CodegenError, InputError):
+    for cls in (ConfigError, CheckpointError, CBuildError, ExportError, CodegenError, InputError, PilError,
+                DeviationError):
         assert issubclass(cls, RpodError) and not issubclass(cls, ValueError), cls
 
 
