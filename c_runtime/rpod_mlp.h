@@ -7,10 +7,12 @@
  * binary without symbol clashes (whatever generator version produced them), the
  * object files reference no external symbol at all (no libm, no libc), and the
  * compile-time layer sizes propagate into the loops for unrolling/vectorisation.
+ * This is the full set (both precisions, every kernel); a generated directory's
+ * copy holds only the kernels its model uses, in its precision.
  *
  * Flight-code rules kept here: no heap, no static or global mutable state, no
- * recursion, no VLAs; every loop is bounded by its `n` argument, which the
- * generated code always passes as a compile-time constant.
+ * recursion, no VLAs; every loop is bounded by its `n` argument (or the layer's
+ * sizes), which the generated code always passes as compile-time constants.
  *
  * Numerics (C99, IEEE-754 binary32/binary64, round-to-nearest).  Build with
  * `-ffp-contract=off` and never with `-ffast-math`: the NaN checks and the
@@ -23,9 +25,16 @@
  * rearranged as 1 - 2/(u + 2) so that the rounding error of u is damped.  The
  * input is clamped where tanh rounds to +-1.  Maximum absolute error against
  * the exact tanh (see README.md for how it was measured):
- *   - float  (m = 2, 10 terms, clamp 9):    RPOD_MLP_TANH_F_MAX_ERR
- *   - double (m = 4, 14 terms, clamp 19.1): RPOD_MLP_TANH_D_MAX_ERR
- * Data-independent timing: no branches, only selects (compiled to min/max/blend).
+ *   - float  (m = 2, 10 terms, clamp 9):    1.0e-7
+ *   - double (m = 4, 14 terms, clamp 19.1): 3.0e-16
+ *
+ * Dense layers on Cortex-M with a single-precision FPU (FPv4-SP, FPv5: Cortex-M4F,
+ * M7, M33, ...) run a register-blocked kernel with a few lines of inline assembly
+ * (rpod_mlp_mla8_f): gcc never emits the load-multiple and multiply-accumulate
+ * instructions under -ffp-contract=off.  It computes the same operations in the same
+ * order as the portable C, so the bits are the same; define RPOD_MLP_PORTABLE_C to
+ * build the portable C there too.
+ * Data-independent timing: no data-dependent branches, only selects.
  */
 #ifndef RPOD_MLP_H
 #define RPOD_MLP_H
@@ -45,86 +54,99 @@
 #define RPOD_MLP_RESTRICT
 #endif
 
+/* 1: the float dense layers use the Cortex-M FPU kernel (gcc or clang, M-profile Arm, a single-precision
+ * FPU with 32 single registers); 0: the portable C.  Same bits either way (see rpod_mlp_mla8_f). */
+#if defined(__GNUC__) && defined(__ARM_ARCH_PROFILE) && defined(__ARM_FP) && !defined(RPOD_MLP_PORTABLE_C)
+#if (__ARM_ARCH_PROFILE == 'M') && ((__ARM_FP & 4) != 0)
+#define RPOD_MLP_CORTEX_M_FPU 1
+#endif
+#endif
+#ifndef RPOD_MLP_CORTEX_M_FPU
+#define RPOD_MLP_CORTEX_M_FPU 0
+#endif
+
 /** Measured bound of |rpod_mlp_tanh_f(x) - tanh(x)| over every finite float x. */
 #define RPOD_MLP_TANH_F_MAX_ERR 1.0e-7
 /** Measured bound of |rpod_mlp_tanh_d(x) - tanh(x)| on a dense grid (double). */
 #define RPOD_MLP_TANH_D_MAX_ERR 3.0e-16
 
-/* Inputs are clamped here: 1 - tanh(9) = 3.0e-8 < ulp(1)/2 in float, 1 - tanh(19.1) = 5.0e-17 in double. */
+/* tanh inputs are clamped here: 1 - tanh(9) = 3.0e-8 < ulp(1)/2 in float, 1 - tanh(19.1) = 5.0e-17 in double. */
 #define RPOD_MLP_TANH_F_CLAMP 9.0f
 #define RPOD_MLP_TANH_D_CLAMP 19.1
 
 /* ------------------------------------------------------------------ float */
 
-/** Saturate x to [lo, hi] (lo <= hi); NaN stays NaN (comparisons with NaN are false). */
-static inline float rpod_mlp_clamp_f(float x, float lo, float hi)
-{
-    x = (x < lo) ? lo : x;
-    return (x > hi) ? hi : x;
-}
-
 /**
- * tanh for |x| <= RPOD_MLP_TANH_F_CLAMP (the caller clamps; see rpod_mlp_tanh_f).
+ * tanh for |x| <= RPOD_MLP_TANH_F_CLAMP (the caller clamps).
  * Kept apart from the clamp so that gcc -O2 if-converts and vectorises the loop
  * (a constant arm in the same loop body makes it duplicate the code into branches).
  */
 static inline float rpod_mlp_tanh_core_f(float x)
 {
-    float a = (x < 0.0f) ? -x : x;
-    float z, u, d, t;
-    int big;
-    z = 0.5f * a;                         /* 2|x| / 2^m with m = 2 */
+    const float a = (x < 0.0f) ? -x : x;
+    const float z = 0.5f * a;             /* 2|x| / 2^m with m = 2 */
+    float u;
+    float d;
+    float t;
     /* expm1(z) = z + z^2 (1/2! + z/3! + ... + z^8/10!), Horner */
     u = 2.75573200e-07f;                  /* 1/10! */
-    u = u * z + 2.75573188e-06f;          /* 1/9! */
-    u = u * z + 2.48015876e-05f;          /* 1/8! */
-    u = u * z + 1.98412701e-04f;          /* 1/7! */
-    u = u * z + 1.38888892e-03f;          /* 1/6! */
-    u = u * z + 8.33333377e-03f;          /* 1/5! */
-    u = u * z + 4.16666679e-02f;          /* 1/4! */
-    u = u * z + 1.66666672e-01f;          /* 1/3! */
-    u = u * z + 5.00000000e-01f;          /* 1/2! */
-    u = z + z * (z * u);
-    u = (u + u) + u * u;                  /* expm1(2y) = u (u + 2), twice */
-    u = (u + u) + u * u;
+    u = (u * z) + 2.75573188e-06f;        /* 1/9! */
+    u = (u * z) + 2.48015876e-05f;        /* 1/8! */
+    u = (u * z) + 1.98412701e-04f;        /* 1/7! */
+    u = (u * z) + 1.38888892e-03f;        /* 1/6! */
+    u = (u * z) + 8.33333377e-03f;        /* 1/5! */
+    u = (u * z) + 4.16666679e-02f;        /* 1/4! */
+    u = (u * z) + 1.66666672e-01f;        /* 1/3! */
+    u = (u * z) + 5.00000000e-01f;        /* 1/2! */
+    u = z + (z * (z * u));
+    u = (u + u) + (u * u);                /* expm1(2y) = u (u + 2), twice */
+    u = (u + u) + (u * u);
     d = u + 2.0f;
-    big = (u > 4.0f);
-    t = (big ? 1.0f : 0.0f) + (big ? -2.0f : u) / d;
+    /* u > 4: 1 - 2/(u + 2), else u/(u + 2): the same operations either way (selects, no branch) */
+    t = ((u > 4.0f) ? 1.0f : 0.0f) + (((u > 4.0f) ? -2.0f : u) / d);
     return (x < 0.0f) ? -t : t;
 }
 
 /** Branch-free tanh in float arithmetic; NaN in -> NaN out. */
 static inline float rpod_mlp_tanh_f(float x)
 {
-    return rpod_mlp_tanh_core_f(rpod_mlp_clamp_f(x, -RPOD_MLP_TANH_F_CLAMP, RPOD_MLP_TANH_F_CLAMP));
+    const float v = (x < -RPOD_MLP_TANH_F_CLAMP) ? -RPOD_MLP_TANH_F_CLAMP : x;
+    return rpod_mlp_tanh_core_f((v > RPOD_MLP_TANH_F_CLAMP) ? RPOD_MLP_TANH_F_CLAMP : v);
 }
 
 /** Sigmoid from the same tanh: 1/(1 + e^-x) = 0.5 + 0.5 tanh(x/2). */
 static inline float rpod_mlp_sigmoid_f(float x)
 {
-    return 0.5f + 0.5f * rpod_mlp_tanh_f(0.5f * x);
+    return 0.5f + (0.5f * rpod_mlp_tanh_f(0.5f * x));
 }
 
 /*
- * Dense layer y = b + x W, W stored [in][out], computed one input row at a time
- * ("axpy" over the outputs; the compiler vectorises the inner loop, and four rows
- * per pass cut the loads/stores of the accumulator by 4).  The summation order is
- * always b + x0 w0 + x1 w1 + ... in sequence, whichever kernel handles a row, so
- * results do not depend on the grouping.  The first pass starts from the bias
- * (no separate copy, which compilers would turn into a memcpy call).
+ * Dense layer y = b + x W, W stored [n_in][span] row by row (input i's weights at
+ * w[i * span]), span the output count padded to whole 32-byte vectors (the padding
+ * columns are zero; their outputs are computed and never read).
+ *
+ * Summation order, whichever kernel runs: every output is b + x0 w0 + x1 w1 + ...
+ * added in input order, one rounding per multiply and one per add, so the results
+ * do not depend on the grouping nor on the target.
+ *
+ * Portable C (the generated code calls these with constant sizes): one input row at
+ * a time over all outputs ("axpy"; the compiler vectorises the loop over the outputs,
+ * and four rows per pass cut the loads and stores of the accumulators by 4).  The
+ * first pass starts from the bias (no separate copy, which compilers would turn into
+ * a memcpy call).
  */
 
-/** acc[o] = b[o] + x * w[o] */
+/** acc[o] = b[o] + x[0] w[o] */
 static inline void rpod_mlp_bias_axpy_f(
     size_t n,
-    float x,
+    const float *RPOD_MLP_RESTRICT x,
     const float *RPOD_MLP_RESTRICT w,
     const float *RPOD_MLP_RESTRICT b,
     float *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = b[o] + w[o] * x;
+        acc[o] = b[o] + (w[o] * x[0]);
     }
 }
 
@@ -141,20 +163,20 @@ static inline void rpod_mlp_bias_axpy4_f(
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = (((b[o] + w0[o] * x[0]) + w1[o] * x[1]) + w2[o] * x[2]) + w3[o] * x[3];
+        acc[o] = (((b[o] + (w0[o] * x[0])) + (w1[o] * x[1])) + (w2[o] * x[2])) + (w3[o] * x[3]);
     }
 }
 
-/** acc[o] += x * w[o] */
+/** acc[o] += x[0] w[o] */
 static inline void rpod_mlp_axpy_f(
     size_t n,
-    float x,
+    const float *RPOD_MLP_RESTRICT x,
     const float *RPOD_MLP_RESTRICT w,
     float *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = acc[o] + w[o] * x;
+        acc[o] = acc[o] + (w[o] * x[0]);
     }
 }
 
@@ -170,9 +192,76 @@ static inline void rpod_mlp_axpy4_f(
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = (((acc[o] + w0[o] * x[0]) + w1[o] * x[1]) + w2[o] * x[2]) + w3[o] * x[3];
+        acc[o] = (((acc[o] + (w0[o] * x[0])) + (w1[o] * x[1])) + (w2[o] * x[2])) + (w3[o] * x[3]);
     }
 }
+
+#if RPOD_MLP_CORTEX_M_FPU
+/*
+ * Cortex-M FPU kernel (the generated code calls it instead of the axpy kernels when
+ * RPOD_MLP_CORTEX_M_FPU is 1): eight output accumulators stay in FPU registers over
+ * the whole input vector (one pass per block of 8 outputs; span is a multiple of 8),
+ * and each input costs one vldm of its 8 weights and eight vmla.f32.
+ *
+ * vmla.f32 is the chained multiply-accumulate: the product is rounded to float, then
+ * added and rounded again, exactly what the portable C's acc + (w * x) does (vfma,
+ * the fused one, would not be, and is not used).  Same operations, same order, same
+ * bits as the portable C on every input, NaN and Inf included (`rpod pil` compares
+ * every call with the host build).  It needs about 45 % fewer instructions per call;
+ * fewer cycles too, but less so on Cortex-M4, where vmla.f32 takes 3 cycles against
+ * 1 + 1 for vmul + vadd (QEMU counts instructions, not cycles).
+ */
+
+/** acc[k] = acc[k] + (w[k] * x) for k < 8: the kernels' only assembly (one vldm, eight vmla.f32). */
+static inline void rpod_mlp_mla8_f(float acc[8], const float *w, float x)
+{
+    __asm__("vldm %[w], {s16-s23}\n\t"
+            "vmla.f32 %[a0], s16, %[x]\n\t"
+            "vmla.f32 %[a1], s17, %[x]\n\t"
+            "vmla.f32 %[a2], s18, %[x]\n\t"
+            "vmla.f32 %[a3], s19, %[x]\n\t"
+            "vmla.f32 %[a4], s20, %[x]\n\t"
+            "vmla.f32 %[a5], s21, %[x]\n\t"
+            "vmla.f32 %[a6], s22, %[x]\n\t"
+            "vmla.f32 %[a7], s23, %[x]"
+            : [a0] "+t"(acc[0]), [a1] "+t"(acc[1]), [a2] "+t"(acc[2]), [a3] "+t"(acc[3]),
+              [a4] "+t"(acc[4]), [a5] "+t"(acc[5]), [a6] "+t"(acc[6]), [a7] "+t"(acc[7])
+            : [w] "r"(w), [x] "t"(x)
+            : "s16", "s17", "s18", "s19", "s20", "s21", "s22", "s23", "memory");
+}
+
+/** y = b + x W: x has n_in values, W n_in rows of span weights, b and y span values. */
+static inline void rpod_mlp_dense_f(const float *x, size_t n_in, const float *w, size_t span, const float *b,
+                                    float *y)
+{
+    size_t j;
+    size_t i;
+    for (j = 0u; j < span; j += 8u) {
+        const float *wj = &w[j];
+        float acc[8];
+        acc[0] = b[j + 0u];
+        acc[1] = b[j + 1u];
+        acc[2] = b[j + 2u];
+        acc[3] = b[j + 3u];
+        acc[4] = b[j + 4u];
+        acc[5] = b[j + 5u];
+        acc[6] = b[j + 6u];
+        acc[7] = b[j + 7u];
+        for (i = 0u; i < n_in; ++i) {
+            rpod_mlp_mla8_f(acc, wj, x[i]);
+            wj = &wj[span];
+        }
+        y[j + 0u] = acc[0];
+        y[j + 1u] = acc[1];
+        y[j + 2u] = acc[2];
+        y[j + 3u] = acc[3];
+        y[j + 4u] = acc[4];
+        y[j + 5u] = acc[5];
+        y[j + 6u] = acc[6];
+        y[j + 7u] = acc[7];
+    }
+}
+#endif
 
 /*
  * Activations: dst[i] = f(src[i]), in place when dst == src.  Clamp and tanh run in
@@ -183,21 +272,25 @@ static inline void rpod_mlp_tanh_vec_f(size_t n, const float *src, float *dst)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = rpod_mlp_clamp_f(src[i], -RPOD_MLP_TANH_F_CLAMP, RPOD_MLP_TANH_F_CLAMP);
+        const float v = (src[i] < -RPOD_MLP_TANH_F_CLAMP) ? -RPOD_MLP_TANH_F_CLAMP : src[i];
+        dst[i] = (v > RPOD_MLP_TANH_F_CLAMP) ? RPOD_MLP_TANH_F_CLAMP : v;
     }
     for (i = 0u; i < n; ++i) {
         dst[i] = rpod_mlp_tanh_core_f(dst[i]);
     }
 }
 
+/** 1/(1 + e^-x) = 0.5 + 0.5 tanh(x/2). */
 static inline void rpod_mlp_sigmoid_vec_f(size_t n, const float *src, float *dst)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = rpod_mlp_clamp_f(0.5f * src[i], -RPOD_MLP_TANH_F_CLAMP, RPOD_MLP_TANH_F_CLAMP);
+        const float h = 0.5f * src[i];
+        const float v = (h < -RPOD_MLP_TANH_F_CLAMP) ? -RPOD_MLP_TANH_F_CLAMP : h;
+        dst[i] = (v > RPOD_MLP_TANH_F_CLAMP) ? RPOD_MLP_TANH_F_CLAMP : v;
     }
     for (i = 0u; i < n; ++i) {
-        dst[i] = 0.5f + 0.5f * rpod_mlp_tanh_core_f(dst[i]);
+        dst[i] = 0.5f + (0.5f * rpod_mlp_tanh_core_f(dst[i]));
     }
 }
 
@@ -210,129 +303,139 @@ static inline void rpod_mlp_relu_vec_f(size_t n, const float *src, float *dst)
     }
 }
 
-static inline void rpod_mlp_leaky_relu_vec_f(size_t n, float alpha, const float *src, float *dst)
+/** x if x >= 0, else alpha x; keeps NaN. */
+static inline void rpod_mlp_leaky_relu_vec_f(size_t n, const float *src, float *dst, float alpha)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = (src[i] < 0.0f) ? alpha * src[i] : src[i];
+        dst[i] = (src[i] < 0.0f) ? (alpha * src[i]) : src[i];
     }
 }
 
+/** Saturation bounds of rpod_mlp_clip_vec_f: lo <= hi. */
+typedef struct {
+    float lo;
+    float hi;
+} rpod_mlp_range_f_t;
+
 /**
- * Saturate to [lo, hi] (lo <= hi).  NaN-safe in the sense that matters for flight
+ * Saturate to [range.lo, range.hi].  NaN-safe in the sense that matters for flight
  * code: a NaN is never turned into a plausible in-range value; it stays NaN and the
  * finiteness check after the network turns it into an error with zeroed outputs.
  */
-static inline void rpod_mlp_clip_vec_f(size_t n, float lo, float hi, const float *src, float *dst)
+static inline void rpod_mlp_clip_vec_f(size_t n, const float *src, float *dst, rpod_mlp_range_f_t range)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = rpod_mlp_clamp_f(src[i], lo, hi);
+        const float v = (src[i] < range.lo) ? range.lo : src[i];
+        dst[i] = (v > range.hi) ? range.hi : v;
     }
 }
 
 /**
- * 1 if every v[i] is finite, else 0.  Only quiet comparisons (==, !=), so a NaN
+ * 1u if every v[i] is finite, else 0u.  Only quiet comparisons (==, !=), so a NaN
  * raises no FE_INVALID even with floating-point traps enabled.
  */
-static inline int rpod_mlp_all_finite_f(size_t n, const float *v)
+static inline uint32_t rpod_mlp_all_finite_f(size_t n, const float *v)
 {
-    int ok = 1;
+    uint32_t ok = 1u;
     size_t i;
     for (i = 0u; i < n; ++i) {
-        ok &= (v[i] == v[i]) & (v[i] != HUGE_VALF) & (v[i] != -HUGE_VALF);
+        ok &= ((v[i] == v[i]) && (v[i] != HUGE_VALF) && (v[i] != -HUGE_VALF)) ? 1u : 0u;
     }
     return ok;
 }
 
-/** 1 if lo[i] <= v[i] <= hi[i] for all i (call with finite v only). */
-static inline int rpod_mlp_in_box_f(size_t n, const float *v, const float *lo, const float *hi)
+/** 1u if lo[i] <= v[i] <= hi[i] for all i, else 0u (call with finite v only). */
+static inline uint32_t rpod_mlp_in_box_f(size_t n, const float *v, const float *lo, const float *hi)
 {
-    int ok = 1;
+    uint32_t ok = 1u;
     size_t i;
     for (i = 0u; i < n; ++i) {
-        ok &= (v[i] >= lo[i]) & (v[i] <= hi[i]);
+        ok &= ((v[i] >= lo[i]) && (v[i] <= hi[i])) ? 1u : 0u;
     }
     return ok;
 }
 
 /* ----------------------------------------------------------------- double */
 
-/** Saturate x to [lo, hi] (lo <= hi); NaN stays NaN (comparisons with NaN are false). */
-static inline double rpod_mlp_clamp_d(double x, double lo, double hi)
-{
-    x = (x < lo) ? lo : x;
-    return (x > hi) ? hi : x;
-}
-
 /**
- * tanh for |x| <= RPOD_MLP_TANH_D_CLAMP (the caller clamps; see rpod_mlp_tanh_d).
+ * tanh for |x| <= RPOD_MLP_TANH_D_CLAMP (the caller clamps).
  * Kept apart from the clamp so that gcc -O2 if-converts and vectorises the loop
  * (a constant arm in the same loop body makes it duplicate the code into branches).
  */
 static inline double rpod_mlp_tanh_core_d(double x)
 {
-    double a = (x < 0.0) ? -x : x;
-    double z, u, d, t;
-    int big;
-    z = 0.125 * a;                        /* 2|x| / 2^m with m = 4 */
+    const double a = (x < 0.0) ? -x : x;
+    const double z = 0.125 * a;           /* 2|x| / 2^m with m = 4 */
+    double u;
+    double d;
+    double t;
     /* expm1(z) = z + z^2 (1/2! + z/3! + ... + z^12/14!), Horner */
     u = 1.1470745597729725e-11;           /* 1/14! */
-    u = u * z + 1.6059043836821613e-10;   /* 1/13! */
-    u = u * z + 2.0876756987868100e-09;   /* 1/12! */
-    u = u * z + 2.5052108385441720e-08;   /* 1/11! */
-    u = u * z + 2.7557319223985888e-07;   /* 1/10! */
-    u = u * z + 2.7557319223985893e-06;   /* 1/9! */
-    u = u * z + 2.4801587301587302e-05;   /* 1/8! */
-    u = u * z + 1.9841269841269841e-04;   /* 1/7! */
-    u = u * z + 1.3888888888888889e-03;   /* 1/6! */
-    u = u * z + 8.3333333333333332e-03;   /* 1/5! */
-    u = u * z + 4.1666666666666664e-02;   /* 1/4! */
-    u = u * z + 1.6666666666666666e-01;   /* 1/3! */
-    u = u * z + 5.0000000000000000e-01;   /* 1/2! */
-    u = z + z * (z * u);
-    u = (u + u) + u * u;                  /* expm1(2y) = u (u + 2), four times */
-    u = (u + u) + u * u;
-    u = (u + u) + u * u;
-    u = (u + u) + u * u;
+    u = (u * z) + 1.6059043836821613e-10; /* 1/13! */
+    u = (u * z) + 2.0876756987868100e-09; /* 1/12! */
+    u = (u * z) + 2.5052108385441720e-08; /* 1/11! */
+    u = (u * z) + 2.7557319223985888e-07; /* 1/10! */
+    u = (u * z) + 2.7557319223985893e-06; /* 1/9! */
+    u = (u * z) + 2.4801587301587302e-05; /* 1/8! */
+    u = (u * z) + 1.9841269841269841e-04; /* 1/7! */
+    u = (u * z) + 1.3888888888888889e-03; /* 1/6! */
+    u = (u * z) + 8.3333333333333332e-03; /* 1/5! */
+    u = (u * z) + 4.1666666666666664e-02; /* 1/4! */
+    u = (u * z) + 1.6666666666666666e-01; /* 1/3! */
+    u = (u * z) + 5.0000000000000000e-01; /* 1/2! */
+    u = z + (z * (z * u));
+    u = (u + u) + (u * u);                /* expm1(2y) = u (u + 2), four times */
+    u = (u + u) + (u * u);
+    u = (u + u) + (u * u);
+    u = (u + u) + (u * u);
     d = u + 2.0;
-    big = (u > 4.0);
-    t = (big ? 1.0 : 0.0) + (big ? -2.0 : u) / d;
+    /* u > 4: 1 - 2/(u + 2), else u/(u + 2): the same operations either way (selects, no branch) */
+    t = ((u > 4.0) ? 1.0 : 0.0) + (((u > 4.0) ? -2.0 : u) / d);
     return (x < 0.0) ? -t : t;
 }
 
 /** Branch-free tanh in double arithmetic; NaN in -> NaN out. */
 static inline double rpod_mlp_tanh_d(double x)
 {
-    return rpod_mlp_tanh_core_d(rpod_mlp_clamp_d(x, -RPOD_MLP_TANH_D_CLAMP, RPOD_MLP_TANH_D_CLAMP));
+    const double v = (x < -RPOD_MLP_TANH_D_CLAMP) ? -RPOD_MLP_TANH_D_CLAMP : x;
+    return rpod_mlp_tanh_core_d((v > RPOD_MLP_TANH_D_CLAMP) ? RPOD_MLP_TANH_D_CLAMP : v);
 }
 
 /** Sigmoid from the same tanh: 1/(1 + e^-x) = 0.5 + 0.5 tanh(x/2). */
 static inline double rpod_mlp_sigmoid_d(double x)
 {
-    return 0.5 + 0.5 * rpod_mlp_tanh_d(0.5 * x);
+    return 0.5 + (0.5 * rpod_mlp_tanh_d(0.5 * x));
 }
 
 /*
- * Dense layer y = b + x W, W stored [in][out], computed one input row at a time
- * ("axpy" over the outputs; the compiler vectorises the inner loop, and four rows
- * per pass cut the loads/stores of the accumulator by 4).  The summation order is
- * always b + x0 w0 + x1 w1 + ... in sequence, whichever kernel handles a row, so
- * results do not depend on the grouping.  The first pass starts from the bias
- * (no separate copy, which compilers would turn into a memcpy call).
+ * Dense layer y = b + x W, W stored [n_in][span] row by row (input i's weights at
+ * w[i * span]), span the output count padded to whole 32-byte vectors (the padding
+ * columns are zero; their outputs are computed and never read).
+ *
+ * Summation order, whichever kernel runs: every output is b + x0 w0 + x1 w1 + ...
+ * added in input order, one rounding per multiply and one per add, so the results
+ * do not depend on the grouping nor on the target.
+ *
+ * Portable C (the generated code calls these with constant sizes): one input row at
+ * a time over all outputs ("axpy"; the compiler vectorises the loop over the outputs,
+ * and four rows per pass cut the loads and stores of the accumulators by 4).  The
+ * first pass starts from the bias (no separate copy, which compilers would turn into
+ * a memcpy call).
  */
 
-/** acc[o] = b[o] + x * w[o] */
+/** acc[o] = b[o] + x[0] w[o] */
 static inline void rpod_mlp_bias_axpy_d(
     size_t n,
-    double x,
+    const double *RPOD_MLP_RESTRICT x,
     const double *RPOD_MLP_RESTRICT w,
     const double *RPOD_MLP_RESTRICT b,
     double *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = b[o] + w[o] * x;
+        acc[o] = b[o] + (w[o] * x[0]);
     }
 }
 
@@ -349,20 +452,20 @@ static inline void rpod_mlp_bias_axpy4_d(
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = (((b[o] + w0[o] * x[0]) + w1[o] * x[1]) + w2[o] * x[2]) + w3[o] * x[3];
+        acc[o] = (((b[o] + (w0[o] * x[0])) + (w1[o] * x[1])) + (w2[o] * x[2])) + (w3[o] * x[3]);
     }
 }
 
-/** acc[o] += x * w[o] */
+/** acc[o] += x[0] w[o] */
 static inline void rpod_mlp_axpy_d(
     size_t n,
-    double x,
+    const double *RPOD_MLP_RESTRICT x,
     const double *RPOD_MLP_RESTRICT w,
     double *RPOD_MLP_RESTRICT acc)
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = acc[o] + w[o] * x;
+        acc[o] = acc[o] + (w[o] * x[0]);
     }
 }
 
@@ -378,7 +481,7 @@ static inline void rpod_mlp_axpy4_d(
 {
     size_t o;
     for (o = 0u; o < n; ++o) {
-        acc[o] = (((acc[o] + w0[o] * x[0]) + w1[o] * x[1]) + w2[o] * x[2]) + w3[o] * x[3];
+        acc[o] = (((acc[o] + (w0[o] * x[0])) + (w1[o] * x[1])) + (w2[o] * x[2])) + (w3[o] * x[3]);
     }
 }
 
@@ -391,21 +494,25 @@ static inline void rpod_mlp_tanh_vec_d(size_t n, const double *src, double *dst)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = rpod_mlp_clamp_d(src[i], -RPOD_MLP_TANH_D_CLAMP, RPOD_MLP_TANH_D_CLAMP);
+        const double v = (src[i] < -RPOD_MLP_TANH_D_CLAMP) ? -RPOD_MLP_TANH_D_CLAMP : src[i];
+        dst[i] = (v > RPOD_MLP_TANH_D_CLAMP) ? RPOD_MLP_TANH_D_CLAMP : v;
     }
     for (i = 0u; i < n; ++i) {
         dst[i] = rpod_mlp_tanh_core_d(dst[i]);
     }
 }
 
+/** 1/(1 + e^-x) = 0.5 + 0.5 tanh(x/2). */
 static inline void rpod_mlp_sigmoid_vec_d(size_t n, const double *src, double *dst)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = rpod_mlp_clamp_d(0.5 * src[i], -RPOD_MLP_TANH_D_CLAMP, RPOD_MLP_TANH_D_CLAMP);
+        const double h = 0.5 * src[i];
+        const double v = (h < -RPOD_MLP_TANH_D_CLAMP) ? -RPOD_MLP_TANH_D_CLAMP : h;
+        dst[i] = (v > RPOD_MLP_TANH_D_CLAMP) ? RPOD_MLP_TANH_D_CLAMP : v;
     }
     for (i = 0u; i < n; ++i) {
-        dst[i] = 0.5 + 0.5 * rpod_mlp_tanh_core_d(dst[i]);
+        dst[i] = 0.5 + (0.5 * rpod_mlp_tanh_core_d(dst[i]));
     }
 }
 
@@ -418,48 +525,56 @@ static inline void rpod_mlp_relu_vec_d(size_t n, const double *src, double *dst)
     }
 }
 
-static inline void rpod_mlp_leaky_relu_vec_d(size_t n, double alpha, const double *src, double *dst)
+/** x if x >= 0, else alpha x; keeps NaN. */
+static inline void rpod_mlp_leaky_relu_vec_d(size_t n, const double *src, double *dst, double alpha)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = (src[i] < 0.0) ? alpha * src[i] : src[i];
+        dst[i] = (src[i] < 0.0) ? (alpha * src[i]) : src[i];
     }
 }
 
+/** Saturation bounds of rpod_mlp_clip_vec_d: lo <= hi. */
+typedef struct {
+    double lo;
+    double hi;
+} rpod_mlp_range_d_t;
+
 /**
- * Saturate to [lo, hi] (lo <= hi).  NaN-safe in the sense that matters for flight
+ * Saturate to [range.lo, range.hi].  NaN-safe in the sense that matters for flight
  * code: a NaN is never turned into a plausible in-range value; it stays NaN and the
  * finiteness check after the network turns it into an error with zeroed outputs.
  */
-static inline void rpod_mlp_clip_vec_d(size_t n, double lo, double hi, const double *src, double *dst)
+static inline void rpod_mlp_clip_vec_d(size_t n, const double *src, double *dst, rpod_mlp_range_d_t range)
 {
     size_t i;
     for (i = 0u; i < n; ++i) {
-        dst[i] = rpod_mlp_clamp_d(src[i], lo, hi);
+        const double v = (src[i] < range.lo) ? range.lo : src[i];
+        dst[i] = (v > range.hi) ? range.hi : v;
     }
 }
 
 /**
- * 1 if every v[i] is finite, else 0.  Only quiet comparisons (==, !=), so a NaN
+ * 1u if every v[i] is finite, else 0u.  Only quiet comparisons (==, !=), so a NaN
  * raises no FE_INVALID even with floating-point traps enabled.
  */
-static inline int rpod_mlp_all_finite_d(size_t n, const double *v)
+static inline uint32_t rpod_mlp_all_finite_d(size_t n, const double *v)
 {
-    int ok = 1;
+    uint32_t ok = 1u;
     size_t i;
     for (i = 0u; i < n; ++i) {
-        ok &= (v[i] == v[i]) & (v[i] != HUGE_VAL) & (v[i] != -HUGE_VAL);
+        ok &= ((v[i] == v[i]) && (v[i] != HUGE_VAL) && (v[i] != -HUGE_VAL)) ? 1u : 0u;
     }
     return ok;
 }
 
-/** 1 if lo[i] <= v[i] <= hi[i] for all i (call with finite v only). */
-static inline int rpod_mlp_in_box_d(size_t n, const double *v, const double *lo, const double *hi)
+/** 1u if lo[i] <= v[i] <= hi[i] for all i, else 0u (call with finite v only). */
+static inline uint32_t rpod_mlp_in_box_d(size_t n, const double *v, const double *lo, const double *hi)
 {
-    int ok = 1;
+    uint32_t ok = 1u;
     size_t i;
     for (i = 0u; i < n; ++i) {
-        ok &= (v[i] >= lo[i]) & (v[i] <= hi[i]);
+        ok &= ((v[i] >= lo[i]) && (v[i] <= hi[i])) ? 1u : 0u;
     }
     return ok;
 }

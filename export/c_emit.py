@@ -82,6 +82,8 @@ class Emitter:
         self.arrays: list[str] = []
         self.body: list[str] = []
         self._const_names: dict[tuple[str, bytes], str] = {}
+        self._n_param_consts = 0
+        self._used: set[str] = set()  # dense kernels the emitted code calls
 
     # -- arrays -------------------------------------------------------------------------------
 
@@ -122,13 +124,15 @@ class Emitter:
         padnote = f" + {span - n_out} zero columns (whole 32-byte vectors)" if span > n_out else ""
         lines = [
             f"/* Dense {j} weight, node \"{comment(op.node)}\" ({op.op_type}): {comment(op.attrs['origin'])}.",
-            f" * Stored [in {n_in}][out {n_out}{padnote}] for the per-input axpy loop. */",
-            f"static const {self.p.ctype} {wname}[{n_in}][{span}] = {{",
+            f" * Stored [in {n_in}][out {n_out}{padnote}], row by row: input i's {span} weights at [i * {span}]. */",
+            f"static const {self.p.ctype} {wname}[{n_in * span}] = {{",
         ]
         for i in range(n_in):
-            lines.append(f"    {{ /* in {i} */")
-            lines += format_rows([self.p.lit(v) for v in wp[i]], "        ", 4)
-            lines.append("    }," if i + 1 < n_in else "    }")
+            lines.append(f"    /* in {i} */")
+            rows = format_rows([self.p.lit(v) for v in wp[i]], "    ", 4)
+            if i + 1 < n_in:
+                rows[-1] += ","
+            lines += rows
         lines.append("};")
         self.arrays.append("\n".join(lines))
         src = "zeros (no bias in the ONNX graph)" if op.bias is None else "from the same node(s)"
@@ -165,32 +169,56 @@ class Emitter:
         self.body.append(f"    /* Dense {j}: {op.op_type} \"{comment(op.node)}\", {n_in} -> {n_out} */")
         if x.vid not in self.analysis.finite:
             self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_in}u, {xb});")
+        fpu = self.p.name == "float"  # rpod_mlp.h has a Cortex-M FPU kernel (same bits) for float
+        if fpu:
+            self._used.add("dense_fpu")
+            self.body += ["#if RPOD_MLP_CORTEX_M_FPU",
+                          f"    rpod_mlp_dense{s}({xb}, {n_in}u, {w}, {span}u, {bias}, {yb});",
+                          "#else"]
+
+        def row(i: int) -> str:
+            return f"&{w}[{i * span}]" if isinstance(i, int) else f"&{w}[{i} * {span}u]"
+
         groups = n_in // 4
         if groups:
-            self.body.append(
-                f"    rpod_mlp_bias_axpy4{s}({span}u, &{xb}[0], {w}[0], {w}[1], {w}[2], {w}[3], {bias}, {yb});")
+            self._used.add("bias_axpy4")
+            self.body.append(f"    rpod_mlp_bias_axpy4{s}({span}u, &{xb}[0], {row(0)}, {row(1)}, {row(2)}, {row(3)}, "
+                             f"{bias}, {yb});")
         else:
-            self.body.append(f"    rpod_mlp_bias_axpy{s}({span}u, {xb}[0], {w}[0], {bias}, {yb});")
+            self._used.add("bias_axpy")
+            self.body.append(f"    rpod_mlp_bias_axpy{s}({span}u, &{xb}[0], {row(0)}, {bias}, {yb});")
         if groups > 1:
+            self._used.add("axpy4")
             self.body += [
                 f"    for (i = 4u; i < {4 * groups}u; i += 4u) {{",
-                f"        rpod_mlp_axpy4{s}({span}u, &{xb}[i], {w}[i], {w}[i + 1u], {w}[i + 2u], {w}[i + 3u], {yb});",
+                f"        rpod_mlp_axpy4{s}({span}u, &{xb}[i], {row('i')}, {row('(i + 1u)')}, {row('(i + 2u)')}, "
+                f"{row('(i + 3u)')}, {yb});",
                 "    }",
             ]
         first_single = 4 * groups if groups else 1
         if first_single < n_in:
+            self._used.add("axpy")
             self.body += [
                 f"    for (i = {first_single}u; i < {n_in}u; ++i) {{",
-                f"        rpod_mlp_axpy{s}({span}u, {xb}[i], {w}[i], {yb});",
+                f"        rpod_mlp_axpy{s}({span}u, &{xb}[i], {row('i')}, {yb});",
                 "    }",
             ]
+        if fpu:
+            self.body.append("#endif")
         self.body.append(f"    ok &= rpod_mlp_all_finite{s}({n_out}u, {yb});")
 
-    def _kernel(self, op: Op, kernel: str, params: tuple[str, ...]) -> None:
+    def _kernel(self, op: Op, kernel: str, params: tuple[str, ...], params_struct: str | None) -> None:
         x = op.args[0]
         assert isinstance(x, Ref)
         src, dst = self.plan.buf[x.vid], self.plan.buf[op.out]
-        args = [f"{self.plan.span[op.out]}u"] + [self.p.expr(op.attrs[name]) for name in params] + [src, dst]
+        values = [self.p.expr(op.attrs[name]) for name in params]
+        if params_struct is not None:  # the parameters as one named constant (e.g. a Clip's bounds)
+            self._n_param_consts += 1
+            name = f"k_{kernel.split('_')[0]}{self._n_param_consts}"
+            self.arrays.append(f"/* {op.op_type} \"{comment(op.node)}\": {', '.join(params)} */\n"
+                               f"static const rpod_mlp_{params_struct}{self.p.sfx}_t {name} = {{ {', '.join(values)} }};")
+            values = [name]
+        args = [f"{self.plan.span[op.out]}u", src, dst] + values
         self.body.append(f"    rpod_mlp_{kernel}{self.p.sfx}({', '.join(args)});")
 
     def _inline(self, op: Op, expr: str) -> None:
@@ -211,10 +239,19 @@ class Emitter:
                 continue
             self.body.append(f"    /* {op.op_type} \"{comment(op.node)}\" */")
             if row.kernel is not None:
-                self._kernel(op, row.kernel, row.params)
+                self._kernel(op, row.kernel, row.params, row.params_struct)
             else:
                 assert row.expr is not None
                 self._inline(op, row.expr)
+
+    def kernels(self) -> set[str]:
+        """The rpod_mlp.h kernels the step function calls (kernels.KERNELS names)."""
+        used = {"all_finite"} | self._used
+        for op in self.prog.ops:
+            row = KINDS[op.kind]
+            if row.kernel is not None:
+                used.add(row.kernel)
+        return used
 
     def declarations(self) -> list[str]:
         return [f"{'uint8_t' if b.kind == BOOL else self.p.ctype} {b.name}[{b.size}];" for b in self.plan.buffers]

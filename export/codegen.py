@@ -16,7 +16,8 @@ directory is replaced only when it holds nothing but an earlier output of ours, 
 
 Output: <prefix>.h, <prefix>.c, rpod_mlp.h (kernels), bench_main.c + bench_policy.h
 (native latency bench), Makefile, README.md (integrator notes for that directory: API, flags,
-CMake and Makefile recipes), manifest.json.
+CMake and Makefile recipes, the MISRA deviations), misra_deviations.json (the same deviations, read by
+`make verify-c`), manifest.json.
 Same ONNX bytes and options -> byte-identical files (no timestamps, no paths, sorted
 JSON, floats printed with exact round-trip precision).
 """
@@ -37,7 +38,7 @@ import jinja2
 
 from rpod import __version__
 
-from . import kernels, metadata, passes
+from . import deviations, kernels, metadata, passes
 from .c_emit import PRECISIONS, Emitter, Prec, comment, format_rows
 from .ir import CodegenError, Program, Ref
 from .metadata import IOInfo, MetadataError
@@ -137,6 +138,12 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
         "bench_lo": format_rows(bench_box["lo"], "    ", 4), "bench_hi": format_rows(bench_box["hi"], "    ", 4),
         "narrowed": narrowed, "tanh_max_err": f"{kernels.TANH[prec.name].max_err:.1e}",
     }
+    used = em.kernels() | ({"in_box"} if envelope_arrays else set())
+    devs = deviations.deviations(prefix, used, prec.name)
+    ctx["deviations"] = deviations.readme_rows(devs)
+    ctx["deviations_file"] = deviations.FILE_NAME
+    ctx["cortex_m_fpu"] = "dense_fpu" in used
+    ctx["tanh_used"] = bool(used & {"tanh_vec", "sigmoid_vec"})
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(_TEMPLATES)),
         undefined=jinja2.StrictUndefined,
@@ -152,7 +159,8 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
         "Makefile": env.get_template("Makefile.j2").render(ctx).encode(),
         "README.md": env.get_template("README.md.j2").render(ctx).encode(),
     }
-    files["rpod_mlp.h"] = kernels.render().encode()
+    files["rpod_mlp.h"] = kernels.render(used, prec.name).encode()
+    files[deviations.FILE_NAME] = deviations.to_json(devs).encode()
     for name in _RUNTIME_FILES:
         src = _C_RUNTIME / name
         if not src.is_file():

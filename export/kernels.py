@@ -57,6 +57,7 @@ def _precision_context(p: Prec) -> dict:
     return {
         "name": p.name, "T": p.ctype, "s": p.sfx, "S": p.sfx[1:].upper(), "L": suffix, "huge": p.huge,
         "banner": f"/* {'-' * (_WIDTH - 7 - len(p.ctype))} {p.ctype} */",
+        "vfp": p.name == "float",  # the Cortex-M single-precision FPU kernel exists for float only
         "tanh": {
             "m": t.m, "terms": t.terms, "times": _TIMES[t.m], "measured": t.measured, "max_err": _sci(t.max_err),
             "clamp": f"{t.clamp!r}{suffix}", "clamp_text": f"{t.clamp:g}",
@@ -66,8 +67,23 @@ def _precision_context(p: Prec) -> dict:
     }
 
 
-def render() -> str:
-    """The text of rpod_mlp.h (float kernels, then double)."""
+# Every kernel the template can emit. A generated directory gets those its model uses (codegen asks
+# c_emit.Emitter.kernels(); "dense_fpu" is the float Cortex-M FPU dense kernel); "scalar" (the scalar
+# rpod_mlp_tanh / rpod_mlp_sigmoid and the error-bound macros, for the tools) only the full rendering.
+KERNELS = ("bias_axpy", "bias_axpy4", "axpy", "axpy4", "dense_fpu", "tanh_vec", "sigmoid_vec", "relu_vec", "leaky_relu_vec", "clip_vec", "all_finite", "in_box",
+           "scalar")
+
+
+def render(used: frozenset[str] | set[str] | None = None, precision: str | None = None) -> str:
+    """The text of rpod_mlp.h: with no arguments the full set (every kernel, float then double, as checked
+    in); else only the kernels in `used` (names from KERNELS), in one precision."""
+    full = used is None and precision is None
+    if full:
+        used = set(KERNELS)
+    unknown = set(used or ()) - set(KERNELS)
+    if unknown:
+        raise ValueError(f"unknown kernels {sorted(unknown)}")
+    names = ("float", "double") if precision is None else (precision,)
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(TEMPLATE.parent)),
         undefined=jinja2.StrictUndefined,
@@ -77,8 +93,10 @@ def render() -> str:
         autoescape=False,
     )
     env.filters["col"] = lambda s: str(s).ljust(_COMMENT_COLUMN)
-    precisions = [_precision_context(PRECISIONS[name]) for name in ("float", "double")]
-    return env.get_template(TEMPLATE.name).render(precisions=precisions)
+    precisions = [_precision_context(PRECISIONS[name]) for name in names]
+    used_text = ", ".join(k for k in KERNELS if k in used)
+    return env.get_template(TEMPLATE.name).render(precisions=precisions, used=set(used), full=full,
+                                                  used_text=used_text)
 
 
 def main(argv: list[str] | None = None) -> int:

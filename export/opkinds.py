@@ -10,7 +10,9 @@ Columns of a row (`Kind`):
   as `buf[i]`, `buf[0]` for a broadcast length-1 value, `k_c3[i]` or a literal for a constant) and
   {zero}, {one} the literals 0 and 1 of the precision; it becomes an inline loop over the output.
   ``kernel`` names a vector function `rpod_mlp_<kernel><sfx>(n, <params...>, src, dst)` of rpod_mlp.h,
-  ``params`` the op attributes passed before src and dst as literals.
+  ``params`` the op attributes passed after src and dst as literals, or with ``params_struct`` "range"
+  as one `static const rpod_mlp_range<sfx>_t` constant holding them (two floats side by side are easily
+  swapped by mistake: clang-tidy bugprone-easily-swappable-parameters).
 - ``keeps_finite``: finite operands give a finite result. The finiteness pass uses it to skip the
   re-check of a dense layer's input that only went through such ops since it was last checked.
 - ``span``: how many elements the C writes, which decides buffer sizes and reuse:
@@ -35,6 +37,7 @@ class Kind:
     expr: str | None = None
     kernel: str | None = None
     params: tuple[str, ...] = ()
+    params_struct: str | None = None
     keeps_finite: bool = False
     span: str = "length"
     layer_activation: bool = False
@@ -43,11 +46,11 @@ class Kind:
 
 def _min_max(cmp: str) -> str:
     """NaN-propagating min/max: a NaN in either operand gives NaN."""
-    return f"(({{0}} {cmp} {{1}}) | ({{0}} != {{0}})) ? {{0}} : {{1}}"
+    return f"(({{0}} {cmp} {{1}}) || ({{0}} != {{0}})) ? {{0}} : {{1}}"
 
 
 KINDS: dict[str, Kind] = {
-    # y = b + x W, W [in][out]: kernels rpod_mlp_(bias_)axpy(4); the output is checked finite
+    # y = b + x W, W [in][out]: kernel rpod_mlp_dense over a constant layer description; the output is checked finite
     # (finite afterwards whatever its operands: the emitted code checks its output)
     "dense": Kind("dense", span="padded"),
     # activations and saturation: vector kernels of rpod_mlp.h
@@ -56,7 +59,8 @@ KINDS: dict[str, Kind] = {
     "relu": Kind("act", "relu", kernel="relu_vec", keeps_finite=True, span="input", layer_activation=True),
     "leaky_relu": Kind("act", "leaky_relu", kernel="leaky_relu_vec", params=("alpha",), span="input",
                        layer_activation=True),
-    "clip": Kind("act", "clip", kernel="clip_vec", params=("lo", "hi"), keeps_finite=True, span="input"),
+    "clip": Kind("act", "clip", kernel="clip_vec", params=("lo", "hi"), params_struct="range", keeps_finite=True,
+                 span="input"),
     # elementwise, inline (length-1 operands broadcast)
     "neg": Kind("neg", expr="-{0}"),
     # |x| without libm: 0 - x turns -0 into +0, so bit-exact fabs for every non-NaN x; NaN stays NaN
@@ -67,13 +71,13 @@ KINDS: dict[str, Kind] = {
     "div": Kind("binary", "div", expr="{0} / {1}"),
     "min": Kind("binary", "min", expr=_min_max("<")),
     "max": Kind("binary", "max", expr=_min_max(">")),
-    "lt": Kind("compare", "lt", expr="(uint8_t)({0} < {1})"),
-    "gt": Kind("compare", "gt", expr="(uint8_t)({0} > {1})"),
-    "le": Kind("compare", "le", expr="(uint8_t)({0} <= {1})"),
-    "ge": Kind("compare", "ge", expr="(uint8_t)({0} >= {1})"),
+    "lt": Kind("compare", "lt", expr="({0} < {1}) ? 1u : 0u"),
+    "gt": Kind("compare", "gt", expr="({0} > {1}) ? 1u : 0u"),
+    "le": Kind("compare", "le", expr="({0} <= {1}) ? 1u : 0u"),
+    "ge": Kind("compare", "ge", expr="({0} >= {1}) ? 1u : 0u"),
     "where": Kind("where", expr="({0} != 0u) ? {1} : {2}", control_args=1),
-    "not": Kind("not", expr="(uint8_t)({0} == 0u)"),
-    "cast_bool": Kind("cast_bool", expr="(uint8_t)({0} != {zero})"),
+    "not": Kind("not", expr="({0} == 0u) ? 1u : 0u"),
+    "cast_bool": Kind("cast_bool", expr="({0} != {zero}) ? 1u : 0u"),
     "cast_float": Kind("cast_float", expr="({0} != 0u) ? {one} : {zero}"),
 }
 

@@ -17,7 +17,7 @@ Measured per call on the target:
     time per instruction, 40 ns per tick of the boards' 25 MHz clock): ticks * 40 must agree with the
     plugin's count within one tick plus the few instructions of the window that are not the step's.
   - stack: bytes written below the caller's stack pointer, by stack painting (pil_main.c); beside it the
-    static frame size from -fstack-usage.
+    worst case from -fstack-usage (the step's frame plus every kernel frame kept out of line).
 """
 
 from __future__ import annotations
@@ -349,7 +349,7 @@ def table_markdown(results: list[dict]) -> str:
         "with SysTick under `-icount shift=0`. QEMU is not cycle accurate: the time column assumes one "
         "instruction per cycle and is a lower bound. Sizes: the controller's object file "
         "(arm-none-eabi-size). Stack: painting below the caller's stack pointer (max over all calls) and the "
-        "step function's frame from -fstack-usage (on Cortex-M3 painting also sees the frames of libgcc's "
+        "step's worst case from -fstack-usage: its frame plus the frames of the kernels kept out of line (on Cortex-M3 painting also sees the frames of libgcc's "
         "soft-float routines, which -fstack-usage of the controller's object does not).",
     ]
     return "\n".join(rows + notes) + "\n"

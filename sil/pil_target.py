@@ -82,11 +82,12 @@ class Firmware:
 
     @property
     def step_static_stack(self) -> int | None:
-        """Bytes of the step function's frame per -fstack-usage; None if a callee is not inlined
-        (then the frame alone is not the worst case: see `stack_usage`)."""
-        if len(self.stack_usage) != 1 or self.stack_usage[0]["kind"] != "static":
+        """Worst-case stack of one step per -fstack-usage: the step function's frame plus the frame of every
+        kernel the compiler kept out of line (the controller object has no other functions and no recursion,
+        so the sum bounds any call chain); None if a frame is not static (dynamic or bounded only)."""
+        if not self.stack_usage or any(r["kind"] != "static" for r in self.stack_usage):
             return None
-        return int(self.stack_usage[0]["bytes"])
+        return int(sum(r["bytes"] for r in self.stack_usage))
 
 
 _SECTION_GROUPS = (".text", ".rodata", ".data", ".bss")

@@ -30,7 +30,9 @@ _LINE = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):(?P<col>\d+):(?P<sev>\w+):(?
 
 # Our summaries of the rules that fire on the generated code today (category per MISRA C:2012).
 RULES: dict[str, tuple[str, str]] = {
+    "1.2": ("Advisory", "language extensions should not be used"),
     "2.5": ("Advisory", "a macro is defined but never used in the translation unit"),
+    "2.7": ("Advisory", "a function should have no unused parameters"),
     "8.9": ("Advisory", "an object used in only one function should be defined at block scope"),
     "8.14": ("Required", "the restrict type qualifier shall not be used"),
     "10.1": ("Required", "operand of an inappropriate essential type"),

@@ -35,8 +35,8 @@ def _plant_oob(src: str, prefix: str) -> str:
 
 
 def _plant_uninit(src: str, prefix: str) -> str:
-    pat = (r"rpod_mlp_bias_axpy4_([fd])\((\d+u), (&\w+\[0\]), (\w+\[0\]), (\w+\[1\]), (\w+\[2\]), (\w+\[3\]), "
-           r"(\w+), (\w+)\)")
+    pat = (r"rpod_mlp_bias_axpy4_([fd])\((\d+u), (&\w+\[0\]), (&\w+\[\d+\]), (&\w+\[\d+\]), (&\w+\[\d+\]), "
+           r"(&\w+\[\d+\]), (\w+), (\w+)\)")
     m = re.search(pat, src[src.index(f"{prefix}_step("):]) if f"{prefix}_step(" in src else None
     if m is None:
         raise ValueError("no first dense layer `rpod_mlp_bias_axpy4_*(...)` found in the step function")
@@ -47,11 +47,10 @@ def _plant_uninit(src: str, prefix: str) -> str:
 
 
 def _plant_nan(src: str, prefix: str) -> str:
-    out, n1 = re.subn(r"(if \(rpod_mlp_all_finite_[fd]\(\d+u, in\)) == 0\)", r"\1 == 2)", src, count=1)
-    out, n2 = re.subn(r"out\[i\] = \(ok != 0\) \? (\w+\[i\]) : [-+0-9.e]+f?;", r"out[i] = \1;", out, count=1)
-    out, n3 = re.subn(r"return \(ok != 0\) \? status : \w+;", "return status;", out, count=1)
-    if not (n1 and n2 and n3):
-        raise ValueError(f"input check / output gate / status return not found ({n1}, {n2}, {n3})")
+    out, n1 = re.subn(r"(if \(rpod_mlp_all_finite_[fd]\(\d+u, in\)) == 0u\)", r"\1 == 2u)", src, count=1)
+    out, n2 = re.subn(r"if \(ok != 0u\) \{", "if (ok != 2u) {", out, count=1)  # the output gate always opens
+    if not (n1 and n2):
+        raise ValueError(f"input check / output gate not found ({n1}, {n2})")
     return out
 
 

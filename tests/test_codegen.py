@@ -72,8 +72,9 @@ def _compile_shim(tmp: Path) -> ctypes.CDLL:
         "void nan_probe(float *y) {\n"
         "    float v[8]; size_t i; const float nan = HUGE_VALF - HUGE_VALF;\n"
         "    for (i = 0u; i < 8u; ++i) v[i] = nan;\n"
-        "    rpod_mlp_relu_vec_f(1u, v, v); rpod_mlp_leaky_relu_vec_f(1u, 0.1f, v + 1, v + 1);\n"
-        "    rpod_mlp_clip_vec_f(1u, -1.0f, 1.0f, v + 2, v + 2); rpod_mlp_sigmoid_vec_f(1u, v + 3, v + 3);\n"
+        "    const rpod_mlp_range_f_t r = { -1.0f, 1.0f };\n"
+        "    rpod_mlp_relu_vec_f(1u, v, v); rpod_mlp_leaky_relu_vec_f(1u, v + 1, v + 1, 0.1f);\n"
+        "    rpod_mlp_clip_vec_f(1u, v + 2, v + 2, r); rpod_mlp_sigmoid_vec_f(1u, v + 3, v + 3);\n"
         "    rpod_mlp_tanh_vec_f(1u, v + 4, v + 4);\n"
         "    y[0] = (float)rpod_mlp_all_finite_f(1u, v + 5); v[6] = HUGE_VALF; y[1] = (float)rpod_mlp_all_finite_f(1u, v + 6);\n"
         "    v[7] = -HUGE_VALF; y[2] = (float)rpod_mlp_all_finite_f(1u, v + 7); v[7] = 3.0e38f; y[3] = (float)rpod_mlp_all_finite_f(1u, v + 7);\n"
@@ -136,15 +137,23 @@ def test_tanh_double_error_bound(tmp_path):
 
 
 def test_kernels_header_is_rendered_from_one_template(policy):
-    """c_runtime/rpod_mlp.h (included by the tools, fuzz and target builds) and every generated copy are
-    the rendering of templates/rpod_mlp.h.j2; float and double kernels are the same functions."""
+    """c_runtime/rpod_mlp.h (included by the tools, fuzz and target builds) is the full rendering of
+    templates/rpod_mlp.h.j2; float and double kernels are the same functions (float adds the Cortex-M FPU
+    dense kernel). A generated copy holds exactly the kernels its step function calls, in its precision."""
     text = cg.kernels.render()
     assert (RUNTIME / "rpod_mlp.h").read_text() == text, "run: python -m rpod.export.kernels --write"
-    assert (policy["dir"] / "rpod_mlp.h").read_text() == text
     fns = re.findall(r"^static inline \w+ (rpod_mlp_\w+)_([fd])\(", text, re.M)
     by_prec = {s: [name for name, t in fns if t == s] for s in "fd"}
-    assert by_prec["f"] == by_prec["d"] and len(by_prec["f"]) == 15
-    assert "doubleing" not in text
+    assert [f for f in by_prec["f"] if f not in ("rpod_mlp_mla8", "rpod_mlp_dense")] == by_prec["d"]
+    assert len(by_prec["d"]) == 14 and "doubleing" not in text
+    gen = (policy["dir"] / "rpod_mlp.h").read_text()
+    defined = set(re.findall(r"^static inline \w+ (rpod_mlp_\w+)\(", gen, re.M))
+    called = set(re.findall(r"\b(rpod_mlp_\w+)\(", (policy["dir"] / "rpod_policy.c").read_text()))
+    helpers = {"rpod_mlp_tanh_core_f", "rpod_mlp_mla8_f"}  # called by other kernels only
+    assert defined - helpers == called, (sorted(defined), sorted(called))
+    assert "_d(" not in gen and "RPOD_MLP_TANH_F_MAX_ERR" not in gen  # one precision, no unused macro
+    for m in set(re.findall(r"^#define (RPOD_MLP_\w+)", gen, re.M)) - {"RPOD_MLP_H"}:
+        assert len(re.findall(rf"\b{m}\b", gen)) > 1, f"{m} defined but never used"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,12 +297,12 @@ def test_policy_double_precision(policy, tmp_path):
 
 
 def test_exact_weight_literals_and_traceability(policy):
-    """The C arrays hold the ONNX initializers bit for bit, stored [in][out]."""
+    """The C arrays hold the ONNX initializers bit for bit, stored [in][out] row by row."""
     src = (policy["dir"] / "rpod_policy.c").read_text()
     m = re.search(r'/\* Dense 2 weight, node "/net/net.0/Gemm" \(Gemm\): B = initializer "net.0.weight" \[130, 13\], '
-                  r'transB=1.*?\*/\nstatic const float k_l2_w\[13\]\[136\] = \{(.*?)\n\};', src, re.S)
+                  r'transB=1.*?\*/\nstatic const float k_l2_w\[1768\] = \{(.*?)\n\};', src, re.S)
     assert m, "weight array with its trace comment not found"
-    rows = re.findall(r"\{ /\* in \d+ \*/(.*?)\}", m.group(1), re.S)
+    rows = re.findall(r"/\* in \d+ \*/([^/]*)", m.group(1), re.S)
     vals = np.array([[float(v.strip().rstrip("f")) for v in r.split(",") if v.strip()] for r in rows],
                     dtype=np.float32)
     w = {t.name: numpy_helper.to_array(t) for t in policy["model"].graph.initializer}["net.0.weight"]
@@ -512,29 +521,34 @@ def test_deterministic_output(policy, tmp_path):
     cg.generate(policy["onnx"], tmp_path / "again")  # regenerate over a previous output
     assert {p.name: p.read_bytes() for p in (tmp_path / "again").iterdir()} == first
     assert sorted(first) == sorted(["rpod_policy.h", "rpod_policy.c", "rpod_mlp.h", "bench_main.c", "bench_policy.h",
-                                    "Makefile", "README.md", "manifest.json"])
+                                    "Makefile", "README.md", "manifest.json", "misra_deviations.json"])
 
 
 # sha256 of the generated <prefix>.c and <prefix>.h (prefix "net", the ONNX file's own sha256 replaced by
 # "<onnx sha256>" so that onnx's serialisation does not matter), recorded with the generator of main before
 # it became parse -> IR -> passes -> emitter (issue 8). A refactor of the generator must keep them; change
 # them only together with a deliberate change of the generated C, and say so in the commit.
+# Changed deliberately (issue 10, the .c digests only; the headers are unchanged): single-exit step
+# function, uint32_t finiteness flags, compare ops as `? 1u : 0u`, weights stored 1-D row by row, Clip
+# bounds as a rpod_mlp_range constant, leaky-relu alpha after src/dst, the Cortex-M FPU dense kernel
+# under #if RPOD_MLP_CORTEX_M_FPU. Outputs and statuses are bit-identical to the previous generator on
+# 1.1 M inputs (random at five scales plus the bad-input set) across these models and the shipped policy.
 GOLDEN_SHA256 = {
-    ("policy", "float"): ("0775241f4e111ecde3f35b4fb48d94502d7d400d8947b43de23d9edc9b7d4f7a",
+    ("policy", "float"): ("36b6e74b64d0cf5c41e73dde7d22d43ab02c0c0e74cf0226be460f944d35ae9c",
                           "21e85e70575c28d62352c83e67fef75dec1a49a9a6a48b6b3c61b21e2064dc96"),
-    ("policy", "double"): ("1cf5481d3e673a19281482dc90ca95cf15cd951252e4ce125d90cfd89d3db036",
+    ("policy", "double"): ("e179a7639b5f7475a4ac0ca41586e962fb0eb9a885896b0a315dbc2fa78d28b6",
                            "6c494a85f5aeb7962e490f0bc3f3d771c094ef6dbd66cdc13a0028b56b4dc251"),
-    ("misc", "float"): ("f86fe20355fe9fadb9bba08d6dccc25897e11c9dd65ced9c639691f6c487c514",
+    ("misc", "float"): ("0c690f775fd6f6d5131f2bbee5070c37cdea2c582875c25d1f1acd3d033c2788",
                         "cf3a4c03998815cf7d7ebd0c2d44e784577918239d90e449860672957dfcab89"),
-    ("misc", "double"): ("335ba947241208a6f8ac37f2ae2b4d9ffdad3f2c4a43a1293f8146619c361d86",
+    ("misc", "double"): ("67580926cc68e386a1a4d5cf7f6ac8610482af929367b845845fb8fd2eef1438",
                          "1ea26ca286e1911242cc96c2f6cad7e2f47e2e40afc6267e500860bdd06bb426"),
-    ("cast_flip", "float"): ("b71902375d6b3656cb0659b387f0504fedef5befa6752fb3c80c36b1e300a579",
+    ("cast_flip", "float"): ("ae77e384bc2636a0bb8c3bdc91e24231064c9b7c17303b7014366fc108c184e6",
                              "136050fbee71a58231318d95ba0e5f57e71572240979d6c5388bcabc0a657c48"),
-    ("cast_flip", "double"): ("814e5d88202593ebaa5368a656d17c27f6f61e840c45a1c196bf109a6c1620b7",
+    ("cast_flip", "double"): ("6ef05d2a72f4fa66f61da39bcabbea201c501b76e8d5a138adcedc4a020314de",
                               "4ed8a474d6cc980ca21dfe6171591568929c6ef64c732d0b9e0b84cdd47b2e0f"),
-    ("relu_sigmoid", "float"): ("bde54b77329b8bacf3b39a102b1b729ee9035341f7481323acfaff4c2e632b93",
+    ("relu_sigmoid", "float"): ("fc78579659b912ad142f5f8c02d4d8254f7d16db12e9447f582a77f910a5354c",
                                 "5612c3bd6e27e19c6d0cb8fbd1dcdf2daf214b25f79450a225e279adce407e0b"),
-    ("relu_sigmoid", "double"): ("f775ec7f75d5560d0010430201fc3a3e1fee0331b882fc154a64d3e895066f4b",
+    ("relu_sigmoid", "double"): ("f463d39aa236d74f116c620c550e09aa149ab69e84691ebddf35107ea0a6026a",
                                  "6214cbe0e18b17a01870ac66dfbedcf0d710a4ea6375c409f27f4b18d7c90974"),
 }
 
@@ -655,3 +669,23 @@ def test_inconsistent_metadata_is_refused(tmp_path):
     with pytest.raises(CodegenError, match="rpod.envelope.lo must hold 13 numbers"):
         cg.generate(H.save(m, tmp_path / "m.onnx"), tmp_path / "c")
     assert not (tmp_path / "c").exists()
+
+
+def test_deviations_file_and_readme_section(policy):
+    """Every generated directory documents its MISRA deviations (rule, where, why) in misra_deviations.json,
+    in the format `make verify-c` reads, and in its README."""
+    from rpod.sil.verify_misra import load_deviations
+
+    devs, path = load_deviations(policy["dir"])
+    assert path is not None
+    rules = {d["rule"]: d for d in devs}
+    assert {"8.14", "8.9", "2.5", "2.7", "1.2"} <= set(rules)
+    assert rules["8.9"]["file"] == "rpod_policy.c" and rules["2.5"]["file"] == "rpod_policy.h"
+    readme = (policy["dir"] / "README.md").read_text()
+    for d in devs:
+        assert all(len(d[k]) > 10 for k in ("where", "reason"))
+        assert f"| {d['rule']} ({d['category']}) |" in readme
+    # the 2.5 pattern accepts the index macros, nothing else of the header
+    hdr = (policy["dir"] / "rpod_policy.h").read_text().splitlines()
+    hits = [ln for ln in hdr if re.search(rules["2.5"]["pattern"], ln)]
+    assert len(hits) == 13 + 6 and all("_IN_" in ln or "_OUT_" in ln for ln in hits)

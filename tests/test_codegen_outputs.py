@@ -18,7 +18,8 @@ from onnx import TensorProto, numpy_helper
 
 import codegen_helpers as H
 
-GENERATED = ["Makefile", "README.md", "bench_main.c", "bench_policy.h", "manifest.json", "rpod_mlp.h",
+GENERATED = ["Makefile", "README.md", "bench_main.c", "bench_policy.h", "manifest.json", "misra_deviations.json",
+             "rpod_mlp.h",
              "rpod_policy.c", "rpod_policy.h"]
 
 
