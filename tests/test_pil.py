@@ -38,8 +38,9 @@ def test_pil_flies_runs_bit_identical_to_the_host(pil_m7):
 def test_pil_instruction_count_and_stack_are_plausible(pil_m7):
     r = pil_m7
     i = r["instructions_per_call"]
-    # no FMA (-ffp-contract=off): a multiply and an add per multiply-accumulate at least
-    assert i["min"] >= 2 * MACS
+    # the Cortex-M FPU dense kernel (one chained vmla.f32 per multiply-accumulate, no FMA) is in use:
+    # the goal for this architecture, <= 60,000 instructions per call (the portable C needs ~104,400)
+    assert MACS <= i["min"] and i["median"] <= 60_000
     # the count does not depend on the data on the normal path (branch-free kernels) ...
     assert i["max"] - i["min"] < 0.01 * i["min"]
     # ... and an early error return costs far less than a full evaluation
