@@ -319,6 +319,36 @@ def cmd_pipeline(args: argparse.Namespace) -> dict:
     return result
 
 
+def cmd_pil(args: argparse.Namespace) -> dict:
+    """Processor in the loop on one or more emulated Cortex-M targets (see rpod.sil.pil)."""
+    from pathlib import Path
+
+    from rpod.config import load_scenario
+    from rpod.errors import InputError
+    from rpod.fileio import write_json, write_text_atomic
+    from rpod.sil.pil import run_pil, summary_lines, table_markdown
+
+    if args.runs <= 0:
+        raise InputError(f"--runs must be positive, got {args.runs}")
+    sc = load_scenario(args.config)
+    targets = list(dict.fromkeys(args.target or ["cortex-m7"]))
+    say = None if args.quiet else (lambda s: print(s, flush=True))
+    results = [run_pil(args.c_dir, t, runs=args.runs, seed=args.seed, scenario=sc, log=say) for t in targets]
+    for r in results:
+        print("\n".join(summary_lines(r)))
+    table = table_markdown(results)
+    print(table, end="")
+    out = {"targets": results, "pass": all(r["pass"] for r in results),
+           "failed": [f"{r['target']}.{k}" for r in results for k in r["failed"]], "table_md": table}
+    if args.out:
+        write_json(Path(args.out) / "pil.json", out)
+        write_text_atomic(Path(args.out) / "pil.md", "# Processor in the loop\n\n" + table)
+        print(f"wrote {args.out}/pil.json, {args.out}/pil.md")
+    if not out["pass"]:
+        print(f"rpod pil: failed checks: {'; '.join(out['failed'])}", file=sys.stderr)
+    return out
+
+
 def cmd_report(args: argparse.Namespace) -> dict:
     from rpod.train.paper_report import build_report
 
@@ -485,6 +515,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=2026)
     _add_common(p)
     p.set_defaults(func=cmd_pipeline, outputs={"out": "dir"}, inputs=("policy",))
+
+    p = sub.add_parser("pil", help="processor in the loop: the generated C on emulated Cortex-M (QEMU) flies "
+                                   "docking runs; bit identity, instructions, stack, sizes")
+    p.add_argument("--target", action="append", choices=("cortex-m7", "cortex-m4f", "cortex-m3"),
+                   help="target (repeat for several; default: cortex-m7)")
+    p.add_argument("--c-dir", default="build/apollo/c", help="generated C directory (default: %(default)s)")
+    p.add_argument("--runs", type=int, default=20, help="docking runs from the testing range (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--out", help="write pil.json and pil.md (the per-target table) here")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario the policy flies (default: %(default)s)")
+    _add_common(p)
+    p.set_defaults(func=cmd_pil)
 
     p = sub.add_parser("report", help="the paper's results section regenerated: tables beside the paper's, figures")
     p.add_argument("--policy", default=str(DEFAULT_POLICY))

@@ -69,8 +69,8 @@ def test_bad_inputs_are_refused_cleanly(tmp_path):
 
 def test_help_lists_every_command():
     r = rpod("--help")
-    for cmd in ("train", "ship", "mc", "export", "envelope", "codegen", "sil", "certify", "pipeline", "optimal",
-                "report"):
+    for cmd in ("train", "ship", "mc", "export", "envelope", "codegen", "sil", "certify", "pipeline", "pil",
+                "optimal", "report"):
         assert re.search(rf"^\s+{cmd}\s", r.stdout, flags=re.M), cmd
 
 
@@ -85,10 +85,12 @@ def test_every_user_facing_error_derives_from_rpod_error():
     from rpod.export.sb3 import SB3ExportError
     from rpod.sil.cbuild import CBuildError
     from rpod.sil.foreign import ForeignSilError
+    from rpod.sil.pil_target import PilError
+    from rpod.sil.verify_misra import DeviationError
     from rpod.train.checkpoint import CheckpointError
 
     for cls in (ConfigError, CheckpointError, CBuildError, ExportError, CodegenError, InputError, MetadataError,
-                AnnotateError, ProvenanceError, SB3ExportError, ForeignSilError):
+                AnnotateError, ProvenanceError, SB3ExportError, ForeignSilError, PilError, DeviationError):
         assert issubclass(cls, RpodError) and not issubclass(cls, ValueError), cls
 
 
