@@ -47,6 +47,16 @@ def concat(parts: list, axis: int = -1) -> Any:
     return torch.cat(parts, dim=axis) if is_torch(parts[0]) else np.concatenate(parts, axis=axis)
 
 
+def cross(a: Any, b: Any) -> Any:
+    """a x b over the last axis (..., 3), broadcasting. torch: one torch.linalg.cross kernel (deterministic
+    on CPU, ~10x cheaper than the component formula with a stack, whose small ops dominated the trainer's
+    plant step); numpy: np.cross. The last bit may differ from the component formula."""
+    if is_torch(a):
+        a, b = torch.broadcast_tensors(a, b)
+        return torch.linalg.cross(a, b, dim=-1)
+    return np.cross(a, b)
+
+
 def sqrt(x: Any) -> Any:
     return torch.sqrt(x) if is_torch(x) else np.sqrt(x)
 

@@ -181,6 +181,14 @@ def reward_penalty(x: Any, u_sat: Any, x_next: Any, sc: Scenario) -> Any:
     return total
 
 
+def path_constraints_violated(x: Any, u: Any, x_next: Any, sc: Scenario) -> Any:
+    """True where a transition x --u--> x_next violates a path constraint other than collision: speed,
+    corridor or fov at x_next (where u leads, as in the reward and trajectory_margins), plume at (x, u)."""
+    g = _Geometry(x_next, sc)
+    bad = (_speed(g) < 0) | (_corridor(g) < 0) | (_fov(g) < 0)
+    return bad | (_plume(_Geometry(x, sc), u) < 0)
+
+
 def trajectory_margins(states: np.ndarray, actions: np.ndarray, sc: Scenario) -> dict[str, np.ndarray]:
     """Margins along saved runs: state constraints on states (runs, T+1, 13) -> (runs, T+1), plume on
     (state, action) pairs -> (runs, T). NaN where a run had ended (NaN rows stay NaN)."""

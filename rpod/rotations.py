@@ -45,9 +45,8 @@ def quat_rotate_inv(q: Any, v: Any) -> Any:
 
 
 def cross(a: Any, b: Any) -> Any:
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return B.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+    """a x b over the last axis (..., 3): [ay bz - az by, az bx - ax bz, ax by - ay bx] (rpod.backend.cross)."""
+    return B.cross(a, b)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

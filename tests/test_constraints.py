@@ -345,3 +345,40 @@ def test_constraint_figure(tmp_path, capsys):
     bad = tmp_path / "none.png"
     assert main(["--config", str(REPO_ROOT / "configs" / "apollo-v1.toml"), "--out", str(bad)]) == 1
     assert "no [constraints] table" in capsys.readouterr().err and not bad.exists()
+
+
+def test_path_constraints_violated_is_any_negative_margin_but_collision(sc, rng):
+    from rpod.constraints import path_constraints_violated
+
+    x = np.stack([state_with_port(sc, r, v=v) for r, v in [
+        ((-2.0, 0.0, 0.0), (0.0, 0.0, 0.0)),      # on the axis, slow: nothing violated
+        ((-2.0, 0.9, 0.0), (0.0, 0.0, 0.0)),      # outside the 15 deg corridor at 2 m
+        ((-10.0, 0.0, 0.0), (0.5, 0.0, 0.0)),     # 0.5 m/s > 0.2 + 0.01 * 10
+        ((-4.0, 0.0, 0.0), (0.0, 0.0, 0.0)),      # plume only: braking with 200 N at 4 m
+    ]])
+    u = np.zeros((4, 6))
+    u[3, 0:3] = 200.0 * sc.target_axis          # braking force: along the target docking axis
+    expect = np.zeros(4, dtype=bool)
+    m = margins(x, u, sc)
+    for k in ("speed", "corridor", "fov", "plume"):
+        expect |= m[k] < 0
+    assert list(expect) == [False, True, True, True]
+    # x_next carries the state constraints, (x, u) the plume: pass the same states as both
+    got = path_constraints_violated(x, u, x, sc)
+    assert list(got) == list(expect)
+    got_t = path_constraints_violated(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(x), sc)
+    assert got_t.tolist() == list(expect)
+
+
+def test_cross_product_backends_match_the_component_formula(rng):
+    from rpod.rotations import cross
+
+    a, b = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    ref = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                    a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], -1)
+    np.testing.assert_allclose(cross(a, b), ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cross(torch.from_numpy(a), torch.from_numpy(b)).numpy(), ref, rtol=0, atol=1e-15)
+    # broadcasting a single vector against a batch, as the plant does with the port lever arm
+    np.testing.assert_allclose(cross(torch.from_numpy(a), torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)).numpy(),
+                               np.stack([np.zeros(50), a[:, 2], -a[:, 1]], -1), rtol=0, atol=0)
+    assert cross(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])).tolist() == [0.0, 0.0, 1.0]

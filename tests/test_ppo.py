@@ -103,3 +103,29 @@ def test_normalizer_matches_numpy():
     np.testing.assert_allclose(norm.var.numpy(), allx.var(0), rtol=1e-10)
     z = norm.normalize(torch.tensor([[1.0, -2.0, 1e6]], dtype=torch.float64)).numpy()
     assert z[0, 2] == pytest.approx(5.0)  # clipped
+
+
+def test_edge_test_every_n_updates_and_after_the_last(tmp_path):
+    torch.set_num_threads(1)
+    calls = []
+
+    def ev(actor, norm):
+        calls.append(1)
+        return {"docks": 0, "score": float(len(calls))}
+
+    cfg = train_config_from_table({}, **{**TOY, "edge_test_every": 3})
+    tr = PPOTrainer(DoubleIntegratorEnv(cfg.num_envs, 0), cfg, tmp_path, gammas=(0.95, 0.99), seed=0, evaluate=ev)
+    tr.train(total_steps=7 * cfg.batch_size, progress=False, tensorboard=False)
+    tested = [r["update"] for r in tr.history if "edge_docks" in r]
+    assert tested == [3, 6, 7]  # every third update, and the last one although 7 % 3 != 0
+    assert tr.best["update"] == 7  # the score grew with each test: the last test won
+
+
+def test_selection_ranks_violations_after_collisions_before_score():
+    from rpod.train.ppo import selection_key
+
+    base = {"docks": 120, "collided": 0, "violated": 0, "score": -50.0}
+    assert selection_key(base) > selection_key({**base, "violated": 1, "score": 1e9})
+    assert selection_key({**base, "violated": 5}) > selection_key({**base, "collided": 1, "violated": 0})
+    assert selection_key({**base, "docks": 121, "collided": 2, "violated": 9}) > selection_key(base)
+    assert selection_key({"docks": 120, "score": -50.0}) == selection_key(base)  # absent counts as none

@@ -14,8 +14,9 @@ The paper's choices, and where rpod departs from them (each a [train] key):
   batches; rpod adapts after every minibatch, as rsl_rl does, with kl_target = 0.01).
 * Collisions are penalised and never end an episode; episodes end on docking or at 150 s. Time-limit
   truncation bootstraps the value of the last state (the time is not observed, so it is not a terminal).
-* After every update a deterministic test on the 128 edge cases keeps the best policy (most docks, ties to
-  the higher mean score; rpod ranks fewer collisions before the score).
+* A deterministic test on the 128 edge cases keeps the best policy (most docks, ties to the higher mean
+  score; rpod ranks fewer collisions, then fewer path-constraint violations, before the score). The paper
+  tests after every update; rpod every `edge_test_every` updates and always after the last one.
 * Not in the paper: many parallel envs and short rollouts (num_envs x rollout_steps samples per update),
   minibatch epochs, advantage normalisation, gradient-norm clipping, value targets scaled by a running std
   of returns per stream.
@@ -35,6 +36,7 @@ import numpy as np
 import torch
 
 from rpod.config import Scenario
+from rpod.constraints import path_constraints_violated
 from rpod.fileio import write_text_atomic
 from rpod.machine import machine_description
 from rpod.plant import collided, docked, step
@@ -97,9 +99,10 @@ class Rollout:
 
 
 def selection_key(test: dict) -> tuple:
-    """Best-policy order: most docks, then (ours) fewest collisions, then the higher score (paper: docks,
-    then score; a policy may dock after clipping the LM, which the paper's order would not rank lower)."""
-    return (test["docks"], -test.get("collided", 0), test["score"])
+    """Best-policy order: most docks, then (ours) fewest collisions, then fewest runs violating a path
+    constraint, then the higher score (paper: docks, then score; a policy may dock after clipping the LM or
+    leaving the corridor, which the paper's order would not rank lower)."""
+    return (test["docks"], -test.get("collided", 0), -test.get("violated", 0), test["score"])
 
 
 class VecEnv(Protocol):
@@ -146,7 +149,7 @@ class PPOTrainer:
         self.env_steps = 0
         self.updates = 0
         self.wall_time = 0.0
-        self.best = {"docks": -1, "collided": 0, "score": -math.inf, "update": -1, "env_steps": 0}
+        self.best = {"docks": -1, "collided": 0, "violated": 0, "score": -math.inf, "update": -1, "env_steps": 0}
         self.history: list[dict] = []
 
     # ---------------------------------------------------------------- rollout
@@ -337,10 +340,12 @@ class PPOTrainer:
             ro, ep = self.collect()
             t_roll = time.perf_counter() - t0
             st = self.update(ro)
-            due = self.evaluate is not None and self.updates % cfg.edge_test_every == 0
+            last = self.env_steps + cfg.batch_size > total_steps
+            due = self.evaluate is not None and (self.updates % cfg.edge_test_every == 0 or last)
             edge = self.evaluate(self.actor, self.obs_norm) if due else None
             if edge is not None and selection_key(edge) > selection_key(self.best):
-                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0), "score": edge["score"],
+                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0),
+                             "violated": edge.get("violated", 0), "score": edge["score"],
                              "update": self.updates, "env_steps": self.env_steps}
                 atomic_save(self.policy_payload(edge), self.run_dir / "policy.pt")
             dt_update = time.perf_counter() - t0
@@ -401,6 +406,7 @@ def edge_case_evaluator(scenario: Scenario) -> Evaluator:
         active = torch.ones(n, dtype=torch.bool)
         score = torch.zeros(n, dtype=torch.float64)
         hit = torch.zeros(n, dtype=torch.bool)
+        violated = torch.zeros(n, dtype=torch.bool)  # a path constraint (speed, corridor, fov, plume) had h < 0
         for _ in range(sc.test_steps):
             idx = torch.nonzero(active).squeeze(1)
             if idx.numel() == 0:
@@ -412,9 +418,14 @@ def edge_case_evaluator(scenario: Scenario) -> Evaluator:
             r1, r2 = split_rewards(reward_terms(xa, u, xn, sc, is_docked))
             score[idx] += r1 + r2
             hit[idx] |= collided(xn, sc)
+            if sc.constraints is not None:
+                violated[idx] |= path_constraints_violated(xa, u, xn, sc)
             x[idx] = xn
             active[idx[is_docked]] = False
-        return {"docks": int((~active).sum()), "score": float(score.mean()), "collided": int(hit.sum())}
+        out = {"docks": int((~active).sum()), "score": float(score.mean()), "collided": int(hit.sum())}
+        if sc.constraints is not None:
+            out["violated"] = int(violated.sum())
+        return out
 
     return evaluate
 
