@@ -134,9 +134,9 @@ def save_npz(path: str | Path, res: MCResult, **extra: np.ndarray) -> None:
                             docked=res.docked, collided=res.collided, dt=np.float64(res.dt), **margins, **extra)
 
 
-def _fmt(v: object, digits: int = 4) -> str:
+def format_value(v: object, digits: int = 4) -> str:
     if isinstance(v, list):
-        return "[" + ", ".join(_fmt(x, digits) for x in v) + "]"
+        return "[" + ", ".join(format_value(x, digits) for x in v) + "]"
     if isinstance(v, float):
         return f"{v:.{digits}g}"
     return str(v)
@@ -164,17 +164,17 @@ def format_table(summary: dict, paper: dict | None = None, title: str = "") -> s
     lines = [head + cols, sep]
     for key, label, unit in TABLE_ROWS:
         s = summary[key]
-        row = f"| {label} | {_fmt(s['mean'])} | {_fmt(s['max'])} |"
+        row = f"| {label} | {format_value(s['mean'])} | {format_value(s['max'])} |"
         if paper:
             p = paper.get(key, {})
-            row += f" {_fmt(p.get('mean', '-'))} | {_fmt(p.get('max', '-'))} |"
+            row += f" {format_value(p.get('mean', '-'))} | {format_value(p.get('max', '-'))} |"
         lines.append(row + f" {unit} |")
     if "constraints" in summary:
         lines += ["", "| path constraint | runs violated | violation time (all runs) | worst margin | units |",
                   "|---|---|---|---|---|"]
         for name in CONSTRAINTS:
             c = summary["constraints"][name]
-            worst = "not active" if c["worst_margin"] is None else _fmt(c["worst_margin"])
+            worst = "not active" if c["worst_margin"] is None else format_value(c["worst_margin"])
             lines.append(f"| {name} | {c['runs_violated']}/{summary['runs']} | {c['violation_time_s']:g} s | "
                          f"{worst} | {c['units']} |")
     return "\n".join(lines)

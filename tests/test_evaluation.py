@@ -86,3 +86,44 @@ def test_model_card_results_are_the_policy_and_baseline_monte_carlo(small_policy
     assert info["machine"] == load_policy(small_policy).meta["machine"]  # the training machine, from the file
     card = (tmp_path / "model" / "MODEL_CARD.md").read_text()
     assert f"- Machine: {info['machine']};" in card and "| edge (128, 0) |" in card
+
+
+def test_shipping_over_another_policy_keeps_it_in_the_history(small_policy, tmp_path, monkeypatch):
+    from rpod.train import model_card
+    from rpod.train.checkpoint import load_policy
+    from rpod.train.policy import TorchPolicyController
+    from rpod.train.run import train_smoke_policy
+
+    monkeypatch.setattr(model_card, "EVALUATIONS", (("test", 2, 4), ("edge", 2, 0), ("train", 2, 5)))
+    monkeypatch.setattr(model_card, "REMEASURE", ("test", 3, 7))
+    other = train_smoke_policy(tmp_path / "other", seed=1)
+    model = tmp_path / "model"
+    runs = []
+    for i, pol in enumerate((small_policy, other)):
+        run = tmp_path / f"run{i}"
+        run.mkdir()
+        shutil.copyfile(pol, run / "policy.pt")
+        (run / "history.json").write_text('[{"update": 1, "env_steps": 1536, "wall_time_s": 1.0, "episodes": 96}]')
+        runs.append(run)
+    first = model_card.write_model_card(runs[0], model)
+    assert first["history"] == [] and "## History" not in (model / "MODEL_CARD.md").read_text()
+    old_card = (model / "MODEL_CARD.md").read_text()
+    second = model_card.write_model_card(runs[1], model)
+    tag = first["sha256"][:12]
+    assert load_policy(model / "policy.pt").sha256 == second["sha256"] != first["sha256"]
+    assert (model / "history" / tag / "MODEL_CARD.md").read_text() == old_card
+    assert load_policy(model / "history" / tag / "policy.pt").sha256 == first["sha256"]
+    [h] = second["history"]
+    assert h["sha256"] == first["sha256"] and h["as_shipped"]["test"] == first["results"]["test"]["policy"]
+    # re-measured: the old file flown on REMEASURE under the new file's scenario (with its constraints)
+    ctrl = TorchPolicyController(model / "history" / tag / "policy.pt", TorchPolicyController(other).sc)
+    expect = summarize(simulate(ctrl, initial_states(ctrl.sc, "test", 3, 7), ctrl.sc, ctrl.sc.test_episode_s), ctrl.sc)
+    assert h["remeasured"]["policy"] == expect and "constraints" in expect
+    card = (model / "MODEL_CARD.md").read_text()
+    assert "## History" in card and f"`{tag}` re-measured" in card
+    fov = expect["constraints"]["fov"]
+    assert f"| fov violated (runs) | " in card and f"{fov['runs_violated']}/3" in card
+    # shipping the same file again keeps the history as it is
+    third = model_card.write_model_card(runs[1], model)
+    assert third["history"] == second["history"]
+    assert json.loads((model / "history" / "index.json").read_text()) == [tag]

@@ -12,8 +12,8 @@ import shutil
 from pathlib import Path
 
 from rpod.evaluation import EVALUATIONS, evaluate_policy
-from rpod.fileio import write_text_atomic
-from rpod.montecarlo import format_table
+from rpod.fileio import write_json, write_text_atomic
+from rpod.montecarlo import TABLE_ROWS, format_table, format_value, summarize
 from rpod.paper import MONTE_CARLO, TRAINING
 from rpod.train.checkpoint import load_policy
 from rpod.train.curves import copy_learning_curves
@@ -33,13 +33,72 @@ def _curve_row(history: list[dict], best_update: int) -> dict:
     return {}
 
 
+HISTORY_DIR = "history"
+# (range, runs, seed) on which a replaced policy is re-measured with the new policy's scenario
+REMEASURE = ("test", 1000, 2026)
+
+
+def archive_previous(out: Path, new_sha256: str) -> None:
+    """If `out` holds the card of another policy, keep it: its results.json, MODEL_CARD.md and policy.pt
+    are copied to out/history/<sha256[:12]>/ (listed, oldest first, in out/history/index.json). Nothing
+    happens when the card already describes the new file (re-shipping)."""
+    card = out / "results.json"
+    if not card.exists():
+        return
+    old = json.loads(card.read_text())
+    if old["sha256"] == new_sha256:
+        return
+    dest = out / HISTORY_DIR / old["sha256"][:12]
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("results.json", "MODEL_CARD.md", "policy.pt"):
+        if (out / name).exists():
+            shutil.copyfile(out / name, dest / name)
+    index = out / HISTORY_DIR / "index.json"
+    order = json.loads(index.read_text()) if index.exists() else []
+    if dest.name not in order:
+        write_json(index, order + [dest.name])
+
+
+def _remeasure(old_policy: Path, new_policy: Path, progress: bool) -> dict:
+    """The old policy flown on REMEASURE with the new policy's scenario (same scenario hash required)."""
+    sc = TorchPolicyController(new_policy).sc
+    rng, runs, seed = REMEASURE
+    ctrl = TorchPolicyController(old_policy, sc)
+    res = evaluate_policy(ctrl, sc, ((rng, runs, seed),), progress)[rng]
+    return {"range": rng, "runs": runs, "seed": seed, "policy": summarize(res.policy, sc)}
+
+
+def collect_history(out: Path, progress: bool = False) -> list[dict]:
+    """One compact entry per archived card (oldest first): what it was and what it measured, as shipped and
+    re-measured on the testing range under the current policy's scenario, so that constraints it was never
+    scored on are measured too (computed once, cached in history/<sha>/remeasured.json)."""
+    index = out / HISTORY_DIR / "index.json"
+    entries = []
+    for tag in (json.loads(index.read_text()) if index.exists() else []):
+        d = out / HISTORY_DIR / tag / "results.json"
+        old = json.loads(d.read_text())
+        again = d.parent / "remeasured.json"
+        if not again.exists() and (d.parent / "policy.pt").exists():
+            write_json(again, _remeasure(d.parent / "policy.pt", out / "policy.pt", progress))
+        entries.append({
+            "sha256": old["sha256"], "folder": str(d.parent.relative_to(out)), "command": old["command"],
+            "selected_env_steps": old["selected_env_steps"], "run_wall_time_s": old["run_wall_time_s"],
+            "train_config": old["train_config"], "scenario_hash": old["scenario_hash"],
+            "as_shipped": {k: old["results"][k]["policy"] for k in ("test", "edge", "train")},
+            "remeasured": json.loads(again.read_text()) if again.exists() else None,
+        })
+    return entries
+
+
 def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "configs/apollo.toml",
                      progress: bool = False) -> dict:
+    """Ship run_dir's best policy into out_dir (a card of another policy there moves to out_dir/history/)."""
     run = Path(run_dir)
     out = Path(out_dir)
     src = run / "policy.pt"
     bundle = load_policy(src)
     out.mkdir(parents=True, exist_ok=True)
+    archive_previous(out, bundle.sha256)
     shutil.copyfile(src, out / "policy.pt")
     copy_learning_curves(run, out)
     history = json.loads((run / "history.json").read_text()) if (run / "history.json").exists() else []
@@ -66,6 +125,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
         "git_commit": meta.get("git_commit"),
         "train_config": train_cfg,
         "results": results,
+        "history": collect_history(out, progress),
     }
     write_text_atomic(out / "results.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
     write_text_atomic(out / "MODEL_CARD.md", render_card(info))
@@ -125,6 +185,7 @@ def render_card(info: dict) -> str:
         pv, bv, ppv = t["policy"][key]["mean"], t["baseline"][key]["mean"], MONTE_CARLO[key]["mean"]
         lines.append(f"| {label} | {pv:,.1f} | {bv:,.1f} | {ppv:,.1f} | {_ratio(pv, ppv)} | {_ratio(pv, bv)} |")
     lines += ["", "### Training range, 1000 runs, seed 2026 — policy", "", format_table(r["train"]["policy"]), "",
+              *_history_lines(info, t["policy"]),
               "## Limits", "",
               "- Validated on the paper's testing and training ranges with nominal dynamics (no noise, no",
               "  disturbances, perfect state knowledge, continuous thrust); the exported controller flags inputs",
@@ -132,6 +193,61 @@ def render_card(info: dict) -> str:
               "- Docking accuracy comes from the docking bonus; cross-track errors and the final attitude error",
               "  sit inside the gates but not at zero (as in the paper).", ""]
     return "\n".join(lines)
+
+
+def _mean(s: dict, key: str) -> str:
+    return format_value(s[key]["mean"])
+
+
+def _violations(s: dict | None, name: str) -> str:
+    if s is None or "constraints" not in s:
+        return "not measured"
+    c = s["constraints"][name]
+    worst = "" if c["worst_margin"] is None else f" (worst {c['worst_margin']:.3g} {c['units']})"
+    return f"{c['runs_violated']}/{s['runs']}{worst}"
+
+
+def _history_lines(info: dict, now: dict) -> list[str]:
+    """The card's history: each replaced policy beside this one, on the testing range (1000 runs, seed 2026)
+    as shipped and re-measured under this policy's scenario (its constraints), with edge and training counts."""
+    hist = info.get("history") or []
+    if not hist:
+        return []
+    from rpod.constraints import NAMES
+
+    lines = ["## History", "",
+             "Policies this one replaced (their files and cards: `history/<sha>/`). Testing range, 1000 runs, seed",
+             "2026, means; \"re-measured\": the old file flown again with this card's scenario, whose path",
+             "constraints it was not trained on.", ""]
+    head = "| quantity | this policy |"
+    sep = "|---|---|"
+    cols = []
+    for h in hist:
+        tag = h["sha256"][:12]
+        cols.append((h["as_shipped"]["test"], (h["remeasured"] or {}).get("policy")))
+        head += f" `{tag}` as shipped | `{tag}` re-measured |"
+        sep += "---|---|"
+    lines += [head, sep]
+
+    def row(label: str, fmt) -> None:
+        cells = [fmt(now)] + [c for a, b in cols for c in (fmt(a), fmt(b) if b is not None else "-")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+    row("docked", lambda s: f"{s['docked']}/{s['runs']}")
+    row("collisions", lambda s: str(s["collided"]))
+    for name in NAMES[1:]:
+        row(f"{name} violated (runs)", lambda s, n=name: _violations(s, n))
+    for key, label, unit in TABLE_ROWS:
+        row(f"{label} ({unit})", lambda s, k=key: _mean(s, k))
+    lines.append("")
+    for h in hist:
+        sh = h["as_shipped"]
+        lines += [f"- `{h['sha256'][:12]}`: `{h['command']}`, selected at {h['selected_env_steps']:,} env steps, "
+                  f"run {h['run_wall_time_s']:.0f} s wall time; edge {sh['edge']['docked']}/{sh['edge']['runs']}, "
+                  f"training range {sh['train']['docked']}/{sh['train']['runs']} docked "
+                  f"({sh['train']['collided']} collisions); card: `{h['folder']}/MODEL_CARD.md`."]
+    lines.append("")
+    return lines
 
 
 def ship_summary(info: dict) -> str:
