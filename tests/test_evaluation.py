@@ -127,3 +127,13 @@ def test_shipping_over_another_policy_keeps_it_in_the_history(small_policy, tmp_
     third = model_card.write_model_card(runs[1], model)
     assert third["history"] == second["history"]
     assert json.loads((model / "history" / "index.json").read_text()) == [tag]
+
+
+def test_card_command_names_total_steps_only_for_a_run_stopped_short():
+    from rpod.train.model_card import _train_command
+
+    cfg = {"num_envs": 512, "rollout_steps": 64, "total_steps": 10_000_000}
+    base = "rpod train --config configs/apollo.toml --out runs/x --seed 1"
+    assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 9_994_240) == base  # 305 full updates
+    assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 6_553_600) == base + " --total-steps 6553600"
+    assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, None) == base

@@ -111,7 +111,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
         "sha256": load_policy(out / "policy.pt").sha256,
         "scenario": bundle.scenario_name,
         "scenario_hash": bundle.scenario_hash,
-        "command": f"rpod train --config {config} --out {run_dir} --seed {meta.get('seed')}",
+        "command": _train_command(config, run_dir, meta.get("seed"), train_cfg, final.get("env_steps")),
         "seed": meta.get("seed"),
         "selected_update": meta.get("updates"),
         "selected_env_steps": meta.get("env_steps"),
@@ -130,6 +130,17 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
     write_text_atomic(out / "results.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
     write_text_atomic(out / "MODEL_CARD.md", render_card(info))
     return info
+
+
+def _train_command(config: str, run_dir: str | Path, seed: object, train_cfg: dict, run_steps: int | None) -> str:
+    """The command that reproduces the run; with --total-steps when it stopped before [train] total_steps.
+    A shorter run makes the same updates as the longer one (same config and seed); it tests the edge cases
+    after its last update, which the longer run also did if that update is a multiple of edge_test_every."""
+    cmd = f"rpod train --config {config} --out {run_dir} --seed {seed}"
+    batch = train_cfg.get("num_envs", 0) * train_cfg.get("rollout_steps", 0)
+    if run_steps and batch and run_steps + batch <= train_cfg.get("total_steps", 0):
+        cmd += f" --total-steps {run_steps}"
+    return cmd
 
 
 def _ratio(a: float, b: float) -> str:
