@@ -114,10 +114,13 @@ class Range:
 
 @dataclass(frozen=True)
 class Penalty:
-    """Reward penalty of one constraint: weight * max(0, (band - h) / band)^2 per step (band in h's units)."""
+    """Reward penalty of one constraint per step (rpod.constraints.penalty): weight * s^2 inside the band,
+    weight * (2 s - 1) beyond, s = max(0, (band - h) / band) (band in h's units), at most `cap` (reward units;
+    the optional key penalty_max, absent: no cap)."""
 
     weight: float
     band: float
+    cap: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -160,10 +163,11 @@ def _constraints(top: _Reader) -> Constraints | None:
     for name, (keys, band_unit) in _CONSTRAINT_KEYS.items():
         r = cs.sub(name)
         band_key = f"penalty_band_{band_unit}"
-        r.only(keys + ("penalty_weight", band_key))
+        r.only(keys + ("penalty_weight", band_key, "penalty_max"))
         for k in keys:
             vals[f"{name}.{k}"] = r.num(k, positive=k != "min_range_m", nonneg=True)
-        penalty[name] = Penalty(r.num("penalty_weight", nonneg=True), r.num(band_key, positive=True))
+        cap = r.num("penalty_max", positive=True) if "penalty_max" in r.table else math.inf
+        penalty[name] = Penalty(r.num("penalty_weight", nonneg=True), r.num(band_key, positive=True), cap)
     for name in ("corridor", "fov"):
         if not vals[f"{name}.half_angle_deg"] < 90.0:
             raise ConfigError(f"'constraints.{name}.half_angle_deg' must be in (0, 90), "

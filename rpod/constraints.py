@@ -152,13 +152,16 @@ def margins(x: Any, u: Any, sc: Scenario) -> dict[str, Any]:
     return {**state_margins(x, sc), "plume": plume_margin(x, u, sc)}
 
 
-def penalty(h: Any, weight: float, band: float) -> Any:
+def penalty(h: Any, weight: float, band: float, cap: float = math.inf) -> Any:
     """Smooth reward penalty (>= 0) of a margin h, with s = max(0, (band - h) / band):
     weight * s^2 inside the band (0 for h >= band or inactive, weight on the boundary h = 0), continued
     linearly, weight * (2 s - 1), outside (C1; a far violation keeps a gradient without dwarfing the other
-    terms, as a square would: an untrained policy at 2 m/s would cost 2900 weights per step)."""
+    terms, as a square would: an untrained policy at 2 m/s would cost 2900 weights per step), and at most
+    `cap` per step (bounded like the paper's collision term c sin(.) <= c: a CSM still turning inside the
+    field-of-view range, 165 deg off, would otherwise cost 220 per step and drown the attitude signal)."""
     s = B.clip((band - h) * (1.0 / band), 0.0, np.inf)  # clip, not where: s * 0 would be NaN for h = inf
-    return weight * B.where(s <= 1.0, s * s, 2.0 * s - 1.0)
+    p = weight * B.where(s <= 1.0, s * s, 2.0 * s - 1.0)
+    return p if math.isinf(cap) else B.clip(p, 0.0, cap)
 
 
 def reward_penalty(x: Any, u_sat: Any, x_next: Any, sc: Scenario) -> Any:
@@ -176,7 +179,7 @@ def reward_penalty(x: Any, u_sat: Any, x_next: Any, sc: Scenario) -> Any:
     for name, h in funcs.items():
         p = pen[name]
         if p.weight > 0:
-            term = penalty(h(), p.weight, p.band)
+            term = penalty(h(), p.weight, p.band, p.cap)
             total = term if total is None else total + term
     return total
 

@@ -382,3 +382,23 @@ def test_cross_product_backends_match_the_component_formula(rng):
     np.testing.assert_allclose(cross(torch.from_numpy(a), torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)).numpy(),
                                np.stack([np.zeros(50), a[:, 2], -a[:, 1]], -1), rtol=0, atol=0)
     assert cross(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])).tolist() == [0.0, 0.0, 1.0]
+
+
+def test_penalty_cap_bounds_each_step_and_is_read_from_the_table():
+    h = np.array([np.inf, 0.05, 0.0, -0.1, -10.0])
+    # weight 10, band 0.1: [0, 2.5, 10, 30, 2010] uncapped; penalty_max 25 clips only the last two
+    np.testing.assert_allclose(penalty(h, 10.0, 0.1, 25.0), [0.0, 2.5, 10.0, 25.0, 25.0])
+    np.testing.assert_allclose(penalty(torch.tensor(h), 10.0, 0.1, 25.0).numpy(), [0.0, 2.5, 10.0, 25.0, 25.0])
+    t = table()
+    assert all(math.isinf(p.cap) for p in scenario_from_table(t).constraints.penalty.values())  # absent: no cap
+    t["constraints"]["fov"]["penalty_max"] = 10.0
+    sc2 = scenario_from_table(t)
+    assert sc2.constraints.penalty["fov"].cap == 10.0 and math.isinf(sc2.constraints.penalty["speed"].cap)
+    # the reward applies it: a CSM pointing away from the port inside the fov range pays the cap, not 220
+    x = state_with_port(sc2, (-2.0, 0.0, 0.0), q=[0.0, 0.0, 1.0, 0.0])
+    from rpod.constraints import reward_penalty
+    assert float(reward_penalty(x, np.zeros(6), x, sc2)) == pytest.approx(10.0)
+    assert float(reward_penalty(x, np.zeros(6), x, scenario_from_table(table()))) > 200.0
+    t["constraints"]["fov"]["penalty_max"] = 0.0
+    with pytest.raises(ConfigError, match=r"constraints\.fov\.penalty_max"):
+        scenario_from_table(t)
