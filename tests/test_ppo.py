@@ -129,3 +129,35 @@ def test_selection_ranks_violations_after_collisions_before_score():
     assert selection_key({**base, "violated": 5}) > selection_key({**base, "collided": 1, "violated": 0})
     assert selection_key({**base, "docks": 121, "collided": 2, "violated": 9}) > selection_key(base)
     assert selection_key({"docks": 120, "score": -50.0}) == selection_key(base)  # absent counts as none
+
+
+def test_constraint_ramp_scales_the_penalty_term_of_r1(tmp_path, sc):
+    from rpod.train.vec_env import TorchVecEnv
+
+    seen = []
+
+    class Recording(DoubleIntegratorEnv):
+        def step(self, action):
+            seen.append(self.constraint_scale)
+            return super().step(action)
+
+    cfg = train_config_from_table({}, **{**TOY, "constraint_ramp_updates": 4})
+    tr = PPOTrainer(Recording(cfg.num_envs, 0), cfg, tmp_path, gammas=(0.95, 0.99), seed=0)
+    tr.train(total_steps=6 * cfg.batch_size, progress=False, tensorboard=False)
+    per_update = [seen[i * cfg.rollout_steps] for i in range(6)]
+    assert per_update == [0.25, 0.5, 0.75, 1.0, 1.0, 1.0]
+    assert set(seen[: cfg.rollout_steps]) == {0.25}  # constant within a rollout
+    assert [r["constraint_scale"] for r in tr.history] == per_update
+    # the docking env: r1 = paper terms + scale * constraint term; the episode scores keep the full term
+    env = TorchVecEnv(sc, 64, seed=1, range_name="train")
+    x0 = env.x.clone()
+    x0[:32, 3] = 0.6  # 0.6 m/s at ~20 m: above the speed limit 0.2 + 0.01 d, a penalty
+    env.x = x0.clone()
+    a = torch.zeros(64, 6)
+    full = env.step(a)
+    env.x, env.t = x0.clone(), torch.zeros(64, dtype=torch.int64)
+    env.constraint_scale = 0.25
+    part = env.step(a)
+    assert bool((full.terms["constraint"][:32] < 0).all()) and bool((full.terms["constraint"][32:] == 0).all())
+    torch.testing.assert_close(part.r1, full.r1 - 0.75 * full.terms["constraint"], rtol=0, atol=1e-9)
+    torch.testing.assert_close(part.terms["constraint"], full.terms["constraint"], rtol=0, atol=0)

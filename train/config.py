@@ -36,6 +36,7 @@ class TrainConfig:
     policy_hidden: tuple[int, ...] = (130, 88, 60)
     value_hidden: tuple[int, ...] = (130, 25, 5)
     edge_test_every: int = 1        # updates between deterministic 128-edge-case tests (paper: 1)
+    constraint_ramp_updates: int = 1  # path-constraint penalties scaled by min(1, (update + 1) / this) (ours)
     checkpoint_every: int = 5       # updates between checkpoints
     threads: int = 2
     extra: dict = field(default_factory=dict, compare=False)

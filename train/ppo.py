@@ -12,6 +12,7 @@ The paper's choices, and where rpod departs from them (each a [train] key):
   doublediscountadv). The paper uses Monte-Carlo returns; rpod uses GAE (gae_lambda) per stream.
 * Learning rate and clip parameter adapted to hold a target KL (paper: KL_des = 0.001 over 128-episode
   batches; rpod adapts after every minibatch, as rsl_rl does, with kl_target = 0.01).
+* Path-constraint penalties (ours) may ramp in over the first `constraint_ramp_updates` updates.
 * Collisions are penalised and never end an episode; episodes end on docking or at 150 s. Time-limit
   truncation bootstraps the value of the last state (the time is not observed, so it is not a terminal).
 * A deterministic test on the 128 edge cases keeps the best policy (most docks, ties to the higher mean
@@ -111,6 +112,7 @@ class VecEnv(Protocol):
     n: int
     obs_dim: int
     act_dim: int
+    constraint_scale: float  # factor on the path-constraint reward term (set by the trainer before a rollout)
 
     def reset_all(self) -> torch.Tensor: ...
     def step(self, action: torch.Tensor) -> StepResult: ...
@@ -153,6 +155,12 @@ class PPOTrainer:
         self.history: list[dict] = []
 
     # ---------------------------------------------------------------- rollout
+    @property
+    def constraint_scale(self) -> float:
+        """Ramp of the path-constraint penalties (ours): min(1, (update + 1) / constraint_ramp_updates), so an
+        early policy learns to approach and dock before the constraints shape how (1: full from the start)."""
+        return min(1.0, (self.updates + 1) / self.cfg.constraint_ramp_updates)
+
     @torch.no_grad()
     def values_of(self, z: torch.Tensor) -> torch.Tensor:
         return self.critic(z).to(torch.float64) * self.ret_norm.std
@@ -160,6 +168,7 @@ class PPOTrainer:
     @torch.no_grad()
     def collect(self) -> tuple[Rollout, dict]:
         T, N = self.cfg.rollout_steps, self.cfg.num_envs
+        self.env.constraint_scale = self.constraint_scale
         z_buf = torch.zeros(T, N, self.obs_dim)
         raw = torch.zeros(T, N, self.obs_dim, dtype=torch.float64)
         act = torch.zeros(T, N, self.act_dim)
@@ -357,6 +366,7 @@ class PPOTrainer:
                 "wall_time_s": self.wall_time, "sps": cfg.batch_size / dt_update,
                 "rollout_sps": cfg.batch_size / t_roll,
                 "lr": self.lr, "clip": self.clip,
+                "constraint_scale": min(1.0, self.updates / cfg.constraint_ramp_updates),  # of this rollout
                 "max_action_std": float(self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().max()),
                 **st,
             }

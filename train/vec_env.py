@@ -46,6 +46,8 @@ class TorchVecEnv:
         self.x = self._sample(num_envs)
         self.t = torch.zeros(num_envs, dtype=torch.int64)
         self.score = {k: torch.zeros(num_envs, dtype=torch.float64) for k in TERMS}
+        # factor on the path-constraint term in r1 (the trainer's ramp; scores keep the full term)
+        self.constraint_scale = 1.0
 
     def _sample(self, n: int) -> torch.Tensor:
         return torch.from_numpy(sample_range(self.sc, self.range_name, n, self.rng))
@@ -66,6 +68,8 @@ class TorchVecEnv:
         terminated = docked(x_next, self.sc)
         terms = reward_terms(self.x, u, x_next, self.sc, terminated)
         r1, r2 = split_rewards(terms)
+        if self.constraint_scale != 1.0:
+            r1 = r1 - (1.0 - self.constraint_scale) * terms["constraint"]
         self.t += 1
         for k in TERMS:
             self.score[k] += terms[k]
