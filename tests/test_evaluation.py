@@ -129,7 +129,7 @@ def test_shipping_over_another_policy_keeps_it_in_the_history(small_policy, tmp_
     assert json.loads((model / "history" / "index.json").read_text()) == [tag]
 
 
-def test_card_command_names_total_steps_only_for_a_run_stopped_short():
+def test_card_command_names_total_steps_only_for_a_run_not_stopped_by_the_table():
     from rpod.train.model_card import _train_command
 
     cfg = {"num_envs": 512, "rollout_steps": 64, "total_steps": 10_000_000}
@@ -137,3 +137,4 @@ def test_card_command_names_total_steps_only_for_a_run_stopped_short():
     assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 9_994_240) == base  # 305 full updates
     assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 6_553_600) == base + " --total-steps 6553600"
     assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, None) == base
+    assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 13_107_200) == base + " --total-steps 13107200"

@@ -133,12 +133,12 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
 
 
 def _train_command(config: str, run_dir: str | Path, seed: object, train_cfg: dict, run_steps: int | None) -> str:
-    """The command that reproduces the run; with --total-steps when it stopped before [train] total_steps.
-    A shorter run makes the same updates as the longer one (same config and seed); it tests the edge cases
-    after its last update, which the longer run also did if that update is a multiple of edge_test_every."""
+    """The command that reproduces the run; with --total-steps when the run did not stop where [train]
+    total_steps would (stopped early, or resumed with --resume --total-steps to train longer). Runs with the
+    same config and seed make the same updates; each tests the edge cases after its own last update."""
     cmd = f"rpod train --config {config} --out {run_dir} --seed {seed}"
     batch = train_cfg.get("num_envs", 0) * train_cfg.get("rollout_steps", 0)
-    if run_steps and batch and run_steps + batch <= train_cfg.get("total_steps", 0):
+    if run_steps and batch and run_steps != (train_cfg.get("total_steps", 0) // batch) * batch:
         cmd += f" --total-steps {run_steps}"
     return cmd
 
