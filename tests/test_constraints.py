@@ -292,10 +292,10 @@ def test_reward_penalty_is_the_sum_of_the_margin_penalties(sc, rng):
     u = rng.uniform(-200, 200, (n, 6))
     xn = step(x, u, 1.0, sc)
     p = sc.constraints.penalty
-    want = (penalty(speed_margin(xn, sc), p["speed"].weight, p["speed"].band)
-            + penalty(corridor_margin(xn, sc), p["corridor"].weight, p["corridor"].band)
-            + penalty(fov_margin(xn, sc), p["fov"].weight, p["fov"].band)
-            + penalty(plume_margin(x, u, sc), p["plume"].weight, p["plume"].band))
+    want = (penalty(speed_margin(xn, sc), p["speed"].weight, p["speed"].band, p["speed"].cap)
+            + penalty(corridor_margin(xn, sc), p["corridor"].weight, p["corridor"].band, p["corridor"].cap)
+            + penalty(fov_margin(xn, sc), p["fov"].weight, p["fov"].band, p["fov"].cap)
+            + penalty(plume_margin(x, u, sc), p["plume"].weight, p["plume"].band, p["plume"].cap))
     assert (want > 0).mean() > 0.3
     np.testing.assert_allclose(reward_penalty(x, u, xn, sc), want, rtol=1e-12)
     got = reward_penalty(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(xn), sc).numpy()
@@ -390,7 +390,12 @@ def test_penalty_cap_bounds_each_step_and_is_read_from_the_table():
     np.testing.assert_allclose(penalty(h, 10.0, 0.1, 25.0), [0.0, 2.5, 10.0, 25.0, 25.0])
     np.testing.assert_allclose(penalty(torch.tensor(h), 10.0, 0.1, 25.0).numpy(), [0.0, 2.5, 10.0, 25.0, 25.0])
     t = table()
-    assert all(math.isinf(p.cap) for p in scenario_from_table(t).constraints.penalty.values())  # absent: no cap
+    assert [p.cap for p in scenario_from_table(t).constraints.penalty.values()] == [10.0] * 4  # configs/apollo.toml
+    for name in ("speed", "corridor", "plume"):
+        t["constraints"][name].pop("penalty_max")
+    t["constraints"]["fov"].pop("penalty_max")
+    uncapped = scenario_from_table(t)
+    assert all(math.isinf(p.cap) for p in uncapped.constraints.penalty.values())  # absent: no cap
     t["constraints"]["fov"]["penalty_max"] = 10.0
     sc2 = scenario_from_table(t)
     assert sc2.constraints.penalty["fov"].cap == 10.0 and math.isinf(sc2.constraints.penalty["speed"].cap)
@@ -398,7 +403,7 @@ def test_penalty_cap_bounds_each_step_and_is_read_from_the_table():
     x = state_with_port(sc2, (-2.0, 0.0, 0.0), q=[0.0, 0.0, 1.0, 0.0])
     from rpod.constraints import reward_penalty
     assert float(reward_penalty(x, np.zeros(6), x, sc2)) == pytest.approx(10.0)
-    assert float(reward_penalty(x, np.zeros(6), x, scenario_from_table(table()))) > 200.0
+    assert float(reward_penalty(x, np.zeros(6), x, uncapped)) > 200.0
     t["constraints"]["fov"]["penalty_max"] = 0.0
     with pytest.raises(ConfigError, match=r"constraints\.fov\.penalty_max"):
         scenario_from_table(t)
