@@ -292,10 +292,10 @@ def test_reward_penalty_is_the_sum_of_the_margin_penalties(sc, rng):
     u = rng.uniform(-200, 200, (n, 6))
     xn = step(x, u, 1.0, sc)
     p = sc.constraints.penalty
-    want = (penalty(speed_margin(xn, sc), p["speed"].weight, p["speed"].band)
-            + penalty(corridor_margin(xn, sc), p["corridor"].weight, p["corridor"].band)
-            + penalty(fov_margin(xn, sc), p["fov"].weight, p["fov"].band)
-            + penalty(plume_margin(x, u, sc), p["plume"].weight, p["plume"].band))
+    want = (penalty(speed_margin(xn, sc), p["speed"].weight, p["speed"].band, p["speed"].cap)
+            + penalty(corridor_margin(xn, sc), p["corridor"].weight, p["corridor"].band, p["corridor"].cap)
+            + penalty(fov_margin(xn, sc), p["fov"].weight, p["fov"].band, p["fov"].cap)
+            + penalty(plume_margin(x, u, sc), p["plume"].weight, p["plume"].band, p["plume"].cap))
     assert (want > 0).mean() > 0.3
     np.testing.assert_allclose(reward_penalty(x, u, xn, sc), want, rtol=1e-12)
     got = reward_penalty(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(xn), sc).numpy()
@@ -345,3 +345,65 @@ def test_constraint_figure(tmp_path, capsys):
     bad = tmp_path / "none.png"
     assert main(["--config", str(REPO_ROOT / "configs" / "apollo-v1.toml"), "--out", str(bad)]) == 1
     assert "no [constraints] table" in capsys.readouterr().err and not bad.exists()
+
+
+def test_path_constraints_violated_is_any_negative_margin_but_collision(sc, rng):
+    from rpod.constraints import path_constraints_violated
+
+    x = np.stack([state_with_port(sc, r, v=v) for r, v in [
+        ((-2.0, 0.0, 0.0), (0.0, 0.0, 0.0)),      # on the axis, slow: nothing violated
+        ((-2.0, 0.9, 0.0), (0.0, 0.0, 0.0)),      # outside the 15 deg corridor at 2 m
+        ((-10.0, 0.0, 0.0), (0.5, 0.0, 0.0)),     # 0.5 m/s > 0.2 + 0.01 * 10
+        ((-4.0, 0.0, 0.0), (0.0, 0.0, 0.0)),      # plume only: braking with 200 N at 4 m
+    ]])
+    u = np.zeros((4, 6))
+    u[3, 0:3] = 200.0 * sc.target_axis          # braking force: along the target docking axis
+    expect = np.zeros(4, dtype=bool)
+    m = margins(x, u, sc)
+    for k in ("speed", "corridor", "fov", "plume"):
+        expect |= m[k] < 0
+    assert list(expect) == [False, True, True, True]
+    # x_next carries the state constraints, (x, u) the plume: pass the same states as both
+    got = path_constraints_violated(x, u, x, sc)
+    assert list(got) == list(expect)
+    got_t = path_constraints_violated(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(x), sc)
+    assert got_t.tolist() == list(expect)
+
+
+def test_cross_product_backends_match_the_component_formula(rng):
+    from rpod.rotations import cross
+
+    a, b = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    ref = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                    a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], -1)
+    np.testing.assert_allclose(cross(a, b), ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cross(torch.from_numpy(a), torch.from_numpy(b)).numpy(), ref, rtol=0, atol=1e-15)
+    # broadcasting a single vector against a batch, as the plant does with the port lever arm
+    np.testing.assert_allclose(cross(torch.from_numpy(a), torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)).numpy(),
+                               np.stack([np.zeros(50), a[:, 2], -a[:, 1]], -1), rtol=0, atol=0)
+    assert cross(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])).tolist() == [0.0, 0.0, 1.0]
+
+
+def test_penalty_cap_bounds_each_step_and_is_read_from_the_table():
+    h = np.array([np.inf, 0.05, 0.0, -0.1, -10.0])
+    # weight 10, band 0.1: [0, 2.5, 10, 30, 2010] uncapped; penalty_max 25 clips only the last two
+    np.testing.assert_allclose(penalty(h, 10.0, 0.1, 25.0), [0.0, 2.5, 10.0, 25.0, 25.0])
+    np.testing.assert_allclose(penalty(torch.tensor(h), 10.0, 0.1, 25.0).numpy(), [0.0, 2.5, 10.0, 25.0, 25.0])
+    t = table()
+    assert [p.cap for p in scenario_from_table(t).constraints.penalty.values()] == [10.0] * 4  # configs/apollo.toml
+    for name in ("speed", "corridor", "plume"):
+        t["constraints"][name].pop("penalty_max")
+    t["constraints"]["fov"].pop("penalty_max")
+    uncapped = scenario_from_table(t)
+    assert all(math.isinf(p.cap) for p in uncapped.constraints.penalty.values())  # absent: no cap
+    t["constraints"]["fov"]["penalty_max"] = 10.0
+    sc2 = scenario_from_table(t)
+    assert sc2.constraints.penalty["fov"].cap == 10.0 and math.isinf(sc2.constraints.penalty["speed"].cap)
+    # the reward applies it: a CSM pointing away from the port inside the fov range pays the cap, not 220
+    x = state_with_port(sc2, (-2.0, 0.0, 0.0), q=[0.0, 0.0, 1.0, 0.0])
+    from rpod.constraints import reward_penalty
+    assert float(reward_penalty(x, np.zeros(6), x, sc2)) == pytest.approx(10.0)
+    assert float(reward_penalty(x, np.zeros(6), x, uncapped)) > 200.0
+    t["constraints"]["fov"]["penalty_max"] = 0.0
+    with pytest.raises(ConfigError, match=r"constraints\.fov\.penalty_max"):
+        scenario_from_table(t)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from rpod.evaluation import EVALUATIONS, evaluate_policy
 from rpod.errors import InputError
-from rpod.fileio import atomic_output, output_dir, write_text_atomic
-from rpod.montecarlo import format_table
+from rpod.fileio import atomic_output, output_dir, write_json, write_text_atomic
+from rpod.montecarlo import TABLE_ROWS, format_table, format_value, summarize
 from rpod.paper import MONTE_CARLO, TRAINING
 from rpod.train.checkpoint import load_policy
 from rpod.train.curves import copy_learning_curves
@@ -34,11 +34,69 @@ def _curve_row(history: list[dict], best_update: int) -> dict:
     return {}
 
 
+HISTORY_DIR = "history"
+# (range, runs, seed) on which a replaced policy is re-measured with the new policy's scenario
+REMEASURE = ("test", 1000, 2026)
+
+
+def archive_previous(out: Path, new_sha256: str) -> None:
+    """If `out` holds the card of another policy, keep it: its results.json, MODEL_CARD.md and policy.pt
+    are copied to out/history/<sha256[:12]>/ (listed, oldest first, in out/history/index.json). Nothing
+    happens when the card already describes the new file (re-shipping)."""
+    card = out / "results.json"
+    if not card.exists():
+        return
+    old = json.loads(card.read_text())
+    if old["sha256"] == new_sha256:
+        return
+    dest = out / HISTORY_DIR / old["sha256"][:12]
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("results.json", "MODEL_CARD.md", "policy.pt"):
+        if (out / name).exists():
+            shutil.copyfile(out / name, dest / name)
+    index = out / HISTORY_DIR / "index.json"
+    order = json.loads(index.read_text()) if index.exists() else []
+    if dest.name not in order:
+        write_json(index, order + [dest.name])
+
+
+def _remeasure(old_policy: Path, new_policy: Path, progress: bool) -> dict:
+    """The old policy flown on REMEASURE with the new policy's scenario (same scenario hash required)."""
+    sc = TorchPolicyController(new_policy).sc
+    rng, runs, seed = REMEASURE
+    ctrl = TorchPolicyController(old_policy, sc)
+    res = evaluate_policy(ctrl, sc, ((rng, runs, seed),), progress)[rng]
+    return {"range": rng, "runs": runs, "seed": seed, "policy": summarize(res.policy, sc)}
+
+
+def collect_history(out: Path, progress: bool = False) -> list[dict]:
+    """One compact entry per archived card (oldest first): what it was and what it measured, as shipped and
+    re-measured on the testing range under the current policy's scenario, so that constraints it was never
+    scored on are measured too (computed once, cached in history/<sha>/remeasured.json)."""
+    index = out / HISTORY_DIR / "index.json"
+    entries = []
+    for tag in (json.loads(index.read_text()) if index.exists() else []):
+        d = out / HISTORY_DIR / tag / "results.json"
+        old = json.loads(d.read_text())
+        again = d.parent / "remeasured.json"
+        if not again.exists() and (d.parent / "policy.pt").exists():
+            write_json(again, _remeasure(d.parent / "policy.pt", out / "policy.pt", progress))
+        entries.append({
+            "sha256": old["sha256"], "folder": str(d.parent.relative_to(out)), "command": old["command"],
+            "selected_env_steps": old["selected_env_steps"], "run_wall_time_s": old["run_wall_time_s"],
+            "train_config": old["train_config"], "scenario_hash": old["scenario_hash"],
+            "as_shipped": {k: old["results"][k]["policy"] for k in ("test", "edge", "train")},
+            "remeasured": json.loads(again.read_text()) if again.exists() else None,
+        })
+    return entries
+
+
 def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "configs/apollo.toml",
                      progress: bool = False, force: bool = False) -> dict:
     """Evaluate the run's best policy, then write it, its curves, results.json and MODEL_CARD.md to out_dir.
-    A folder that already holds a policy is replaced only with `force`; the result's "warnings" say when the
-    policy does not dock every run of a range."""
+    A folder that already holds a policy is replaced only with `force`, and the replaced policy's card,
+    results and file move to out_dir/history/; the result's "warnings" say when the policy does not dock
+    every run of a range."""
     run = Path(run_dir)
     out = Path(out_dir)
     src = run / "policy.pt"
@@ -58,7 +116,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
         "sha256": bundle.sha256,
         "scenario": bundle.scenario_name,
         "scenario_hash": bundle.scenario_hash,
-        "command": f"rpod train --config {config} --out {run_dir} --seed {meta.get('seed')}",
+        "command": _train_command(config, run_dir, meta.get("seed"), train_cfg, final.get("env_steps")),
         "seed": meta.get("seed"),
         "selected_update": meta.get("updates"),
         "selected_env_steps": meta.get("env_steps"),
@@ -75,6 +133,8 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
     }
     info["warnings"] = dock_warnings(results)
     with output_dir(out):
+        archive_previous(out, bundle.sha256)  # only now: nothing moves if the evaluation fails
+        info["history"] = collect_history(out, progress)
         with atomic_output(out / "policy.pt") as tmp:
             shutil.copyfile(src, tmp)
         copy_learning_curves(run, out)
@@ -96,6 +156,17 @@ def dock_warnings(results: dict) -> list[str]:
 def _num(v: float | None, spec: str) -> str:
     """A number of the card, or "unknown" (a run stopped before its first history.json has no totals)."""
     return "unknown" if v is None else format(v, spec)
+
+
+def _train_command(config: str, run_dir: str | Path, seed: object, train_cfg: dict, run_steps: int | None) -> str:
+    """The command that reproduces the run; with --total-steps when the run did not stop where [train]
+    total_steps would (stopped early, or resumed with --resume --total-steps to train longer). Runs with the
+    same config and seed make the same updates; each tests the edge cases after its own last update."""
+    cmd = f"rpod train --config {config} --out {run_dir} --seed {seed}"
+    batch = train_cfg.get("num_envs", 0) * train_cfg.get("rollout_steps", 0)
+    if run_steps and batch and run_steps != (train_cfg.get("total_steps", 0) // batch) * batch:
+        cmd += f" --total-steps {run_steps}"
+    return cmd
 
 
 def _ratio(a: float, b: float) -> str:
@@ -151,6 +222,7 @@ def render_card(info: dict) -> str:
         pv, bv, ppv = t["policy"][key]["mean"], t["baseline"][key]["mean"], MONTE_CARLO[key]["mean"]
         lines.append(f"| {label} | {pv:,.1f} | {bv:,.1f} | {ppv:,.1f} | {_ratio(pv, ppv)} | {_ratio(pv, bv)} |")
     lines += ["", "### Training range, 1000 runs, seed 2026 — policy", "", format_table(r["train"]["policy"]), "",
+              *_history_lines(info, t["policy"]),
               "## Limits", "",
               "- Validated on the paper's testing and training ranges with nominal dynamics (no noise, no",
               "  disturbances, perfect state knowledge, continuous thrust); the exported controller flags inputs",
@@ -158,6 +230,61 @@ def render_card(info: dict) -> str:
               "- Docking accuracy comes from the docking bonus; cross-track errors and the final attitude error",
               "  sit inside the gates but not at zero (as in the paper).", ""]
     return "\n".join(lines)
+
+
+def _mean(s: dict, key: str) -> str:
+    return format_value(s[key]["mean"])
+
+
+def _violations(s: dict | None, name: str) -> str:
+    if s is None or "constraints" not in s:
+        return "not measured"
+    c = s["constraints"][name]
+    worst = "" if c["worst_margin"] is None else f" (worst {c['worst_margin']:.3g} {c['units']})"
+    return f"{c['runs_violated']}/{s['runs']}{worst}"
+
+
+def _history_lines(info: dict, now: dict) -> list[str]:
+    """The card's history: each replaced policy beside this one, on the testing range (1000 runs, seed 2026)
+    as shipped and re-measured under this policy's scenario (its constraints), with edge and training counts."""
+    hist = info.get("history") or []
+    if not hist:
+        return []
+    from rpod.constraints import NAMES
+
+    lines = ["## History", "",
+             "Policies this one replaced (their files and cards: `history/<sha>/`). Testing range, 1000 runs, seed",
+             "2026, means; \"re-measured\": the old file flown again with this card's scenario, whose path",
+             "constraints it was not trained on.", ""]
+    head = "| quantity | this policy |"
+    sep = "|---|---|"
+    cols = []
+    for h in hist:
+        tag = h["sha256"][:12]
+        cols.append((h["as_shipped"]["test"], (h["remeasured"] or {}).get("policy")))
+        head += f" `{tag}` as shipped | `{tag}` re-measured |"
+        sep += "---|---|"
+    lines += [head, sep]
+
+    def row(label: str, fmt) -> None:
+        cells = [fmt(now)] + [c for a, b in cols for c in (fmt(a), fmt(b) if b is not None else "-")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+    row("docked", lambda s: f"{s['docked']}/{s['runs']}")
+    row("collisions", lambda s: str(s["collided"]))
+    for name in NAMES[1:]:
+        row(f"{name} violated (runs)", lambda s, n=name: _violations(s, n))
+    for key, label, unit in TABLE_ROWS:
+        row(f"{label} ({unit})", lambda s, k=key: _mean(s, k))
+    lines.append("")
+    for h in hist:
+        sh = h["as_shipped"]
+        lines += [f"- `{h['sha256'][:12]}`: `{h['command']}`, selected at {h['selected_env_steps']:,} env steps, "
+                  f"run {h['run_wall_time_s']:.0f} s wall time; edge {sh['edge']['docked']}/{sh['edge']['runs']}, "
+                  f"training range {sh['train']['docked']}/{sh['train']['runs']} docked "
+                  f"({sh['train']['collided']} collisions); card: `{h['folder']}/MODEL_CARD.md`."]
+    lines.append("")
+    return lines
 
 
 def ship_summary(info: dict) -> str:

@@ -12,10 +12,12 @@ The paper's choices, and where rpod departs from them (each a [train] key):
   doublediscountadv). The paper uses Monte-Carlo returns; rpod uses GAE (gae_lambda) per stream.
 * Learning rate and clip parameter adapted to hold a target KL (paper: KL_des = 0.001 over 128-episode
   batches; rpod adapts after every minibatch, as rsl_rl does, with kl_target = 0.01).
+* Path-constraint penalties (ours) may ramp in over the first `constraint_ramp_updates` updates.
 * Collisions are penalised and never end an episode; episodes end on docking or at 150 s. Time-limit
   truncation bootstraps the value of the last state (the time is not observed, so it is not a terminal).
-* After every update a deterministic test on the 128 edge cases keeps the best policy (most docks, ties to
-  the higher mean score; rpod ranks fewer collisions before the score).
+* A deterministic test on the 128 edge cases keeps the best policy (most docks, ties to the higher mean
+  score; rpod ranks fewer collisions, then fewer path-constraint violations, before the score). The paper
+  tests after every update; rpod every `edge_test_every` updates and always after the last one.
 * Not in the paper: many parallel envs and short rollouts (num_envs x rollout_steps samples per update),
   minibatch epochs, advantage normalisation, gradient-norm clipping, value targets scaled by a running std
   of returns per stream.
@@ -35,6 +37,7 @@ import numpy as np
 import torch
 
 from rpod.config import Scenario
+from rpod.constraints import path_constraints_violated
 from rpod.fileio import write_text_atomic
 from rpod.machine import machine_description
 from rpod.plant import collided, docked, step
@@ -97,9 +100,10 @@ class Rollout:
 
 
 def selection_key(test: dict) -> tuple:
-    """Best-policy order: most docks, then (ours) fewest collisions, then the higher score (paper: docks,
-    then score; a policy may dock after clipping the LM, which the paper's order would not rank lower)."""
-    return (test["docks"], -test.get("collided", 0), test["score"])
+    """Best-policy order: most docks, then (ours) fewest collisions, then fewest runs violating a path
+    constraint, then the higher score (paper: docks, then score; a policy may dock after clipping the LM or
+    leaving the corridor, which the paper's order would not rank lower)."""
+    return (test["docks"], -test.get("collided", 0), -test.get("violated", 0), test["score"])
 
 
 class VecEnv(Protocol):
@@ -108,6 +112,7 @@ class VecEnv(Protocol):
     n: int
     obs_dim: int
     act_dim: int
+    constraint_scale: float  # factor on the path-constraint reward term (set by the trainer before a rollout)
 
     def reset_all(self) -> torch.Tensor: ...
     def step(self, action: torch.Tensor) -> StepResult: ...
@@ -146,11 +151,17 @@ class PPOTrainer:
         self.env_steps = 0
         self.updates = 0
         self.wall_time = 0.0
-        self.best = {"docks": -1, "collided": 0, "score": -math.inf, "update": -1, "env_steps": 0}
+        self.best = {"docks": -1, "collided": 0, "violated": 0, "score": -math.inf, "update": -1, "env_steps": 0}
         self.history: list[dict] = []
         self.target_steps: int | None = None  # the env steps this run trains to (recorded for --resume)
 
     # ---------------------------------------------------------------- rollout
+    @property
+    def constraint_scale(self) -> float:
+        """Ramp of the path-constraint penalties (ours): min(1, (update + 1) / constraint_ramp_updates), so an
+        early policy learns to approach and dock before the constraints shape how (1: full from the start)."""
+        return min(1.0, (self.updates + 1) / self.cfg.constraint_ramp_updates)
+
     @torch.no_grad()
     def values_of(self, z: torch.Tensor) -> torch.Tensor:
         return self.critic(z).to(torch.float64) * self.ret_norm.std
@@ -158,6 +169,7 @@ class PPOTrainer:
     @torch.no_grad()
     def collect(self) -> tuple[Rollout, dict]:
         T, N = self.cfg.rollout_steps, self.cfg.num_envs
+        self.env.constraint_scale = self.constraint_scale
         z_buf = torch.zeros(T, N, self.obs_dim)
         raw = torch.zeros(T, N, self.obs_dim, dtype=torch.float64)
         act = torch.zeros(T, N, self.act_dim)
@@ -345,10 +357,12 @@ class PPOTrainer:
             ro, ep = self.collect()
             t_roll = time.perf_counter() - t0
             st = self.update(ro)
-            due = self.evaluate is not None and self.updates % cfg.edge_test_every == 0
+            last = self.env_steps + cfg.batch_size > total_steps
+            due = self.evaluate is not None and (self.updates % cfg.edge_test_every == 0 or last)
             edge = self.evaluate(self.actor, self.obs_norm) if due else None
             if edge is not None and selection_key(edge) > selection_key(self.best):
-                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0), "score": edge["score"],
+                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0),
+                             "violated": edge.get("violated", 0), "score": edge["score"],
                              "update": self.updates, "env_steps": self.env_steps}
                 atomic_save(self.policy_payload(edge), self.run_dir / "policy.pt")
             dt_update = time.perf_counter() - t0
@@ -360,6 +374,7 @@ class PPOTrainer:
                 "wall_time_s": self.wall_time, "sps": cfg.batch_size / dt_update,
                 "rollout_sps": cfg.batch_size / t_roll,
                 "lr": self.lr, "clip": self.clip,
+                "constraint_scale": min(1.0, self.updates / cfg.constraint_ramp_updates),  # of this rollout
                 "max_action_std": float(self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().max()),
                 **st,
             }
@@ -409,6 +424,7 @@ def edge_case_evaluator(scenario: Scenario) -> Evaluator:
         active = torch.ones(n, dtype=torch.bool)
         score = torch.zeros(n, dtype=torch.float64)
         hit = torch.zeros(n, dtype=torch.bool)
+        violated = torch.zeros(n, dtype=torch.bool)  # a path constraint (speed, corridor, fov, plume) had h < 0
         for _ in range(sc.test_steps):
             idx = torch.nonzero(active).squeeze(1)
             if idx.numel() == 0:
@@ -420,9 +436,14 @@ def edge_case_evaluator(scenario: Scenario) -> Evaluator:
             r1, r2 = split_rewards(reward_terms(xa, u, xn, sc, is_docked))
             score[idx] += r1 + r2
             hit[idx] |= collided(xn, sc)
+            if sc.constraints is not None:
+                violated[idx] |= path_constraints_violated(xa, u, xn, sc)
             x[idx] = xn
             active[idx[is_docked]] = False
-        return {"docks": int((~active).sum()), "score": float(score.mean()), "collided": int(hit.sum())}
+        out = {"docks": int((~active).sum()), "score": float(score.mean()), "collided": int(hit.sum())}
+        if sc.constraints is not None:
+            out["violated"] = int(violated.sum())
+        return out
 
     return evaluate
 
