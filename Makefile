@@ -1,5 +1,5 @@
 # rpod — set-up and main jobs. A fresh machine needs only Python 3.10+, pip and gcc.
-#   make pipeline   export, codegen, compile, SIL and benchmark the shipped policy (build/apollo/)
+#   make pipeline   export, codegen, compile, certify, SIL and benchmark the shipped policy (build/apollo/)
 #   make test       the test suite
 #   make bench      latency benchmarks (pytest-benchmark JSON + the native C bench)
 #   make verify-c   qualification gate of the generated C (MISRA, analyzers, coverage, sanitizers, fuzzing,
