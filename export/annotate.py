@@ -182,13 +182,10 @@ def annotate_file(model_path: str | Path, box: str | Path | None = None, env_id:
 
     if (box is None) == (env_id is None):
         raise AnnotateError("give exactly one of --box FILE or --from-env ENV_ID")
+    from rpod.export.provenance import load_without_data
+
     src = Path(model_path)
-    if not src.is_file():
-        raise FileNotFoundError(2, "no such file", str(src))
-    try:
-        model = onnx.load(str(src), load_external_data=False)
-    except Exception as exc:  # protobuf decode errors come in many types
-        raise AnnotateError(f"{src}: not an ONNX model ({type(exc).__name__})") from None
+    model = load_without_data(src, AnnotateError)
     dst = Path(out) if out is not None else src
     if _has_external_data(model) and dst.resolve().parent != src.resolve().parent:
         raise AnnotateError(f"{src} keeps its weights in external data files; write the annotated model into "

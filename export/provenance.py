@@ -63,16 +63,22 @@ def external_locations(model: onnx.ModelProto) -> list[str]:
     return list(seen)
 
 
+def load_without_data(path: Path, error: type[RpodError]) -> onnx.ModelProto:
+    """The model's graph and metadata without reading its external-data files; a missing file is
+    FileNotFoundError, anything that is not an ONNX model is `error` naming the file."""
+    if not path.is_file():
+        raise FileNotFoundError(2, "no such file", str(path))
+    try:
+        return onnx.load(str(path), load_external_data=False)
+    except Exception as exc:  # protobuf decode errors come in many types
+        raise error(f"{path}: not an ONNX model ({type(exc).__name__})") from None
+
+
 def model_provenance(onnx_path: str | os.PathLike) -> dict:
     """{"model": {"sha256", "bytes"}, "external_data": [{"location", "sha256", "bytes"}, ...]}: no paths, so the
     record (and codegen's manifest) depends on the model's bytes only."""
     p = Path(onnx_path)
-    if not p.is_file():
-        raise FileNotFoundError(2, "no such file", str(p))
-    try:
-        model = onnx.load(str(p), load_external_data=False)
-    except Exception as exc:  # protobuf decode errors come in many types
-        raise ProvenanceError(f"{p}: not an ONNX model ({type(exc).__name__})") from None
+    model = load_without_data(p, ProvenanceError)
     base = p.resolve().parent
     files = []
     for loc in external_locations(model):
