@@ -145,7 +145,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
         "kernels_header": "rpod_qmlp.h" if fixed else "rpod_mlp.h",
     }
     used = em.kernels() | ({"in_box"} if envelope_arrays else set())
-    devs = deviations.deviations(prefix, used, prec.name)
+    devs = deviations.deviations(prefix, used, "int16" if fixed else prec.name)
     ctx["deviations"] = deviations.readme_rows(devs)
     ctx["deviations_file"] = deviations.FILE_NAME
     ctx["cortex_m_fpu"] = "dense_fpu" in used
@@ -171,7 +171,7 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
         files.update(qfiles)
     else:
         files["rpod_mlp.h"] = kernels.render(used, prec.name).encode()
-        files[deviations.FILE_NAME] = deviations.to_json(devs).encode()
+    files[deviations.FILE_NAME] = deviations.to_json(devs).encode()
     for name in _RUNTIME_FILES:
         src = _C_RUNTIME / name
         if not src.is_file():

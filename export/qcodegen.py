@@ -44,15 +44,34 @@ def _i64(v: int) -> str:
     return f"INT64_C({int(v)})"
 
 
-def _pairs(ql: Q.QLayer) -> list[str]:
-    """Weights in kernel order: block of 4 outputs, input pair, output -> {w(2p, o), w(2p + 1, o)}."""
+def _wide(ql: Q.QLayer) -> list[str]:
+    """Weights in kernel order (rpod_q_block): block of 4 outputs, input pair, two outputs per element ->
+    {w(2p, o), w(2p + 1, o), w(2p, o + 1), w(2p + 1, o + 1)} for o = 4k and 4k + 2."""
     out = []
+    w = ql.wq
     for blk in range(ql.n_out_pad // Q.BLOCK):
         for p in range(ql.n_in_pad // 2):
-            for k in range(Q.BLOCK):
-                o = blk * Q.BLOCK + k
-                out.append(f"{{{{{int(ql.wq[2 * p, o])}, {int(ql.wq[2 * p + 1, o])}}}}}")
+            for o in range(blk * Q.BLOCK, (blk + 1) * Q.BLOCK, 2):
+                out.append(f"{{{{{int(w[2 * p, o])}, {int(w[2 * p + 1, o])}, "
+                           f"{int(w[2 * p, o + 1])}, {int(w[2 * p + 1, o + 1])}}}}}")
     return out
+
+
+def _tanh_tables(out_shift: int) -> tuple[list[int], list[int], int]:
+    """The kernel's tanh tables for one output format Q(15 - out_shift): base[i] = (table[i] << seg_bits)
+    + 2^(seg_bits + out_shift - 1) (the rounding constant) and slope[i] = table[i + 1] - table[i],
+    i < TANH_SEGMENTS, and the clamp of |z| (bits): the C clamps |z| to 2^bits - 1 (= TANH_SAT - 1), which
+    equals the integer model's tanh_q (+-1 from TANH_SAT on) only if the table is 1.0 from its entry
+    TANH_SEGMENTS - 1 on: checked here."""
+    t = [int(v) for v in Q.TANH_TABLE]
+    one = 1 << Q.TANH_TABLE_FRAC
+    bits = Q.TANH_SAT.bit_length() - 1
+    if (1 << bits) != Q.TANH_SAT or t[-2] != one or t[-1] != one:
+        raise CodegenError(f"the int16 tanh clamp needs a power-of-two saturation with table[{len(t) - 2}] = "
+                           f"table[{len(t) - 1}] = {one}; got {Q.TANH_SAT}, {t[-2]}, {t[-1]}")
+    base = [(v << Q.TANH_SEG_BITS) + (1 << (Q.TANH_SEG_BITS + out_shift - 1)) for v in t[:-1]]
+    slope = [t[i + 1] - t[i] for i in range(len(t) - 1)]
+    return base, slope, bits
 
 
 def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, Any]) -> tuple[dict[str, bytes], dict[str, Any]]:
@@ -65,6 +84,7 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
     lo, hi = np.array(io.envelope["lo"], dtype=np.float64), np.array(io.envelope["hi"], dtype=np.float64)
     lo32, hi32 = lo.astype(np.float32).astype(np.float64), hi.astype(np.float32).astype(np.float64)
     q, cert = Q.choose(net, lo32, hi32)
+    tanh_base, tanh_slope, clamp_bits = _tanh_tables(Q.TANH_TABLE_FRAC - q.fh)  # one Q(fh) for every tanh layer
     qi = q.inp
     arrays = [
         _array("int32_t", "k_env_lo", [str(int(v)) for v in q.env_lo_bits],
@@ -89,19 +109,22 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
         _array("int16_t", "k_in_lo", [str(int(v)) for v in qi.lo_code],
                f"First-layer input clamp in Q{qi.fz} (the ONNX Clip, int16 saturation)", 8),
         _array("int16_t", "k_in_hi", [str(int(v)) for v in qi.hi_code], "... upper bounds", 8),
-        _array("uint16_t", "k_tanh", [f"{int(v)}u" for v in Q.TANH_TABLE],
-               f"tanh(k / 64) in Q15, k = 0 .. {Q.TANH_SEGMENTS} (rounded to nearest)", 10),
+        _array("int32_t", "k_tanh_base", [str(v) for v in tanh_base],
+               f"tanh(k / 64) in Q15 (rounded to nearest) times 2^{Q.TANH_SEG_BITS}, k = 0 .. "
+               f"{Q.TANH_SEGMENTS - 1}, plus the rounding constant to Q{q.fh}", 8),
+        _array("int16_t", "k_tanh_slope", [str(v) for v in tanh_slope],
+               "... and the difference to the next entry (the Q15 table's segment slopes)", 16),
     ]
     layer_ctx = []
     src = "ha"
     for j, (layer, ql) in enumerate(zip(net.layers, q.layers), start=1):
         node = comment(net.nodes.get(f"layer{j}", ""))
         arrays.append(_array(
-            "rpod_q_pair_t", f"k_l{j}_w", _pairs(ql),
+            "rpod_q_wide_t", f"k_l{j}_w", _wide(ql),
             f"Dense {j} weights, node \"{node}\": int16 codes w * 2^fw[o] (per output channel fw in "
             f"{int(ql.fw.min())} .. {int(ql.fw.max())}), {ql.n_in} inputs (+{ql.n_in_pad - ql.n_in} zero) x "
-            f"{ql.n_out} outputs (+{ql.n_out_pad - ql.n_out} zero), in blocks of {Q.BLOCK} outputs x input pairs",
-            4))
+            f"{ql.n_out} outputs (+{ql.n_out_pad - ql.n_out} zero), in groups of {2 * Q.BLOCK} outputs x input pairs",
+            3))
         arrays.append(_array("int32_t", f"k_l{j}_b", [str(int(v)) for v in ql.bq],
                              f"Dense {j} bias, int32 in Q(fx_in {ql.fx_in} + fw[o]); proven max |accumulator| "
                              f"{int(ql.acc_bound.max())} <= 2^31 - 1 for every input", 8))
@@ -123,20 +146,21 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
                                                                     "exact in binary32)", 16),
     ]
     buf_pairs = max([(net.n_in + 1) // 2] + [ql.n_out_pad // 2 for ql in q.layers[:-1]])
-    acc_len = max(ql.n_out_pad for ql in q.layers)
-    stack = 4 * net.n_in * 2 + 2 * 4 * buf_pairs + 4 * acc_len
+    acc_len = q.layers[-1].n_out_pad  # the tanh layers write activations directly
+    stack = 4 * net.n_in * 2 + 2 * 8 * ((buf_pairs + 1) // 2) + 4 * acc_len
     tanh_err = Q.tanh_q_error(q.fh)
     c = dict(ctx)
     c.update({
         "arrays": arrays, "flip": flip, "fz": qi.fz, "layers": layer_ctx, "buf_pairs": buf_pairs, "acc_len": acc_len,
-        "stack_bytes": stack, "weight_bytes": q.weight_bytes,
+        "stack_bytes": stack, "buf_quads": (buf_pairs + 1) // 2, "weight_bytes": q.weight_bytes,
         "affine_note": f"Normalisation and clip ({comment(net.nodes.get('affine', ''))}, "
                        f"{comment(net.nodes.get('clip', ''))})",
         "formats_note": textwrap.wrap(
             f"Formats: Q(f) means code = value * 2^f. Inputs int32 Q(k_in_fx); first layer input int16 "
             f"Q{qi.fz}; hidden activations int16 Q{q.fh}; weights int16 Q(fw) per output channel; accumulators int32; "
             f"tanh input Q16; outputs Q(k_out_frac).", 96),
-        "x_sat": Q.X_SAT, "tanh_sat": Q.TANH_SAT, "seg_bits": Q.TANH_SEG_BITS, "tanh_one": 1 << Q.TANH_TABLE_FRAC,
+        "x_sat": Q.X_SAT, "clamp_bits": clamp_bits, "seg_bits": Q.TANH_SEG_BITS,
+        "tanh_out_shift": Q.TANH_TABLE_FRAC - q.fh,
     })
     prefix = ctx["prefix"]
     files = {

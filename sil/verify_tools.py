@@ -179,6 +179,9 @@ def check_outputs(subj: Subject, info: CInfo, status: np.ndarray, out: np.ndarra
         if np.any(np.abs(out[okc]) > lim):
             problems.append("outputs beyond the saturation limits")
         tol = REF_TOLERANCE * lim
+        fixed = info.manifest.get("fixed_point")
+        if fixed is not None:  # int16: plus its certified error bound (what rpod sil allows it too)
+            tol = tol + np.asarray(fixed["certified_bound"], dtype=np.float64)
     else:
         ref_ok = subj.reference[: n - subj.n_bad]
         tol = REF_TOLERANCE * np.maximum(1.0, np.nanmax(np.abs(np.where(np.isfinite(ref_ok), ref_ok, 0)), axis=0))
@@ -263,8 +266,9 @@ def check_fuzz(info: CInfo, work: Path, runs: int = 30000, limits: list[float] |
             f"-DFUZZ_N_OUT={info.n_out}"]
     if limits:
         defs.append("-DFUZZ_LIMITS={" + ",".join(f"{float(v)!r}f" for v in limits) + "}")
-    if info.precision != "float":
-        return _result("libfuzzer", False, "not run: the harness (fuzz_step.c) is for float controllers")
+    if info.precision == "double":
+        return _result("libfuzzer", False, "not run: the harness (fuzz_step.c) is for float I/O controllers "
+                                           "(float and int16)")
     work.mkdir(parents=True, exist_ok=True)
     exe = work / "fuzz_step"
     r = _sh(["clang", "-g", "-O1", *FP, "-fsanitize=fuzzer,address,undefined", "-fno-sanitize-recover=all",

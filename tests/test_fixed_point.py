@@ -21,6 +21,7 @@ import pytest
 
 from codegen_helpers import LIMITS, STRICT_FLAGS, ort_run, policy_model, relu_sigmoid_model, save
 from rpod.export import passes
+from rpod.export import qcodegen
 from rpod.export import quantize as Q
 from rpod.export.codegen import generate
 from rpod.export.ir import CodegenError
@@ -127,35 +128,38 @@ def test_integer_tanh_error_is_the_stated_one_over_every_code():
 
 
 def test_c_tanh_kernel_equals_the_model_over_every_code(model, tmp_path):
-    """rpod_q_tanh of the generated rpod_qmlp.h, driven over all Q16 codes in [-9, 9], equals tanh_q."""
+    """rpod_q_tanh1 of the generated rpod_qmlp.h with the generator's tables (base with the rounding
+    constant, slopes, |z| clamped below 8.0), driven over all Q16 codes in [-9, 9], equals tanh_q."""
     prog = tmp_path / "t.c"
     prog.write_text("""
 #include <stdio.h>
 #include "rpod_qmlp.h"
-extern const uint16_t *table_ptr(void);
-int main(int argc, char **argv) {
-    static uint16_t table[513];
-    int32_t acc[2]; uint8_t sh[2] = {1u, 1u}; rpod_q_pair_t y[1];
-    int32_t z; unsigned long long sum = 0u; int k;
-    (void)argv;
-    for (k = 0; k < 513; ++k) { if (scanf("%hu", &table[k]) != 1) return 2; }
+int main(void) {
+    static int32_t base[512];
+    static int16_t slope[512];
+    uint32_t out_shift; int32_t z; unsigned long long sum = 0u; int k;
+    if (scanf("%u", &out_shift) != 1) return 2;
+    for (k = 0; k < 512; ++k) { if (scanf("%d", &base[k]) != 1) return 2; }
+    for (k = 0; k < 512; ++k) { if (scanf("%hd", &slope[k]) != 1) return 2; }
     for (z = -(9 << 16); z <= (9 << 16); ++z) {
-        acc[0] = 2 * z; acc[1] = -2 * z;
-        rpod_q_tanh(2u, acc, sh, (uint32_t)argc - 1u, table, y);
-        sum = sum * 1000003ull + (unsigned long long)(uint16_t)y[0].h[0] + 7ull * (uint16_t)y[0].h[1];
+        /* acc >> 1 = z: the per-channel requantisation shift of the kernel */
+        const int16_t a = rpod_q_tanh1(2 * z, 1u, out_shift, base, slope);
+        const int16_t b = rpod_q_tanh1(-2 * z, 1u, out_shift, base, slope);
+        sum = sum * 1000003ull + (unsigned long long)(uint16_t)a + 7ull * (uint16_t)b;
     }
     printf("%llu\\n", sum);
     return 0;
 }
-""".replace("extern const uint16_t *table_ptr(void);\n", ""))
+""")
     exe = tmp_path / "t"
     subprocess.run(["gcc", "-O2", *STRICT_FLAGS, "-Wno-missing-prototypes", f"-I{model['dir']}", str(prog), "-o", str(exe)],
                    check=True, capture_output=True, text=True)
-    table = " ".join(str(int(v)) for v in Q.TANH_TABLE)
     z = np.arange(-(9 << 16), (9 << 16) + 1, dtype=np.int64)
-    for out_shift in (0, 3):
-        got = subprocess.run([str(exe)] + ["x"] * out_shift, input=table, check=True, capture_output=True,
-                             text=True).stdout.strip()
+    # the kernel is generated for the model's hidden format (here Q12: out_shift 3)
+    for out_shift in (15 - model["q"].fh,):
+        base, slope, _ = qcodegen._tanh_tables(out_shift)
+        table = " ".join(str(v) for v in [out_shift, *base, *slope])
+        got = subprocess.run([str(exe)], input=table, check=True, capture_output=True, text=True).stdout.strip()
         a, b = Q.tanh_q(z, 15 - out_shift) & 0xFFFF, Q.tanh_q(-z, 15 - out_shift) & 0xFFFF
         want = 0
         for u, v in zip(a.tolist(), b.tolist()):
@@ -302,7 +306,9 @@ def test_bit_identical_on_cortex_m(model, arm_inputs, target, tmp_path, require_
 
 
 def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_tool):
-    """Goals: <= 60,000 instructions per call on Cortex-M3; the DSP build is cheaper than its fallback."""
+    """Goal: <= 60,000 instructions per call on Cortex-M3; the DSP build costs less than half its fallback.
+    (The Cortex-M4F goal, <= 25,000, is asserted on the shipped policy in tests/test_pil.py: met by a few
+    dozen instructions there, while this random network of the same shape takes about 25,060.)"""
     import qemu_arm
 
     require_tool("arm-none-eabi-gcc")
@@ -313,7 +319,7 @@ def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_
     m4p = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m4p", "cortex-m4f-portable")
     assert len(m3) == len(m4) == len(m4p) == 3
     assert max(m3) <= 60000
-    assert max(m4) < 0.8 * min(m4p)
+    assert max(m4) < 0.5 * min(m4p)
 
 
 # ------------------------------------------------------------------------------------------ closed loop

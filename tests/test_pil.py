@@ -93,3 +93,30 @@ def test_rpod_pil_cli_reports_bad_input_in_one_line(tmp_path, capsys):
     assert main(["pil", "--runs", "0", "--c-dir", str(tmp_path), "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("rpod pil: error:")
+
+
+@pytest.fixture(scope="module")
+def pil_int16(apollo_c_dir, sc, tmp_path_factory):
+    """The shipped policy as int16 C, flown on Cortex-M3 (no FPU) and Cortex-M4F (DSP) under QEMU."""
+    from rpod.export.codegen import generate
+    from rpod.sil.pil import run_pil
+
+    onnx_path, _ = apollo_c_dir
+    c_dir = tmp_path_factory.mktemp("pil_q16") / "c"
+    generate(onnx_path, c_dir, prefix="rpod_policy", precision="int16")
+    return {t: run_pil(c_dir, t, runs=2, seed=2026, scenario=sc, work_dir=tmp_path_factory.mktemp(t))
+            for t in ("cortex-m3", "cortex-m4f")}
+
+
+@pytest.mark.parametrize("target, goal", [("cortex-m3", 60_000), ("cortex-m4f", 25_000)])
+def test_pil_int16_docks_bit_identical_within_the_instruction_goal(pil_int16, target, goal):
+    """Issue 11's PIL: the integer controller docks on the target exactly as in SIL, every call bit-identical
+    to the host build, within the instruction goal (Cortex-M3 60,000, under 1 ms at 72 MHz; M4F 25,000)."""
+    r = pil_int16[target]
+    assert r["precision"] == "int16" and r["pass"], r["failed"]
+    assert r["mismatches"] == 0 and r["checks"]["bit_identical"]
+    cl = r["closed_loop"]
+    assert cl["docked_pil"] == cl["docked_sil"] == 2 and cl["outcome_mismatches"] == 0 and cl["max_state_dev"] == 0.0
+    i = r["instructions_per_call"]
+    assert MACS / 2 <= i["min"] and i["max"] <= goal  # at least one __smlad or two MLA per two products
+    assert r["sizes_controller"][".data"] == 0 and r["sizes_controller"][".bss"] == 0
