@@ -109,11 +109,10 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, An
         _array("int16_t", "k_in_lo", [str(int(v)) for v in qi.lo_code],
                f"First-layer input clamp in Q{qi.fz} (the ONNX Clip, int16 saturation)", 8),
         _array("int16_t", "k_in_hi", [str(int(v)) for v in qi.hi_code], "... upper bounds", 8),
-        _array("int32_t", "k_tanh_base", [str(v) for v in tanh_base],
-               f"tanh(k / 64) in Q15 (rounded to nearest) times 2^{Q.TANH_SEG_BITS}, k = 0 .. "
-               f"{Q.TANH_SEGMENTS - 1}, plus the rounding constant to Q{q.fh}", 8),
-        _array("int16_t", "k_tanh_slope", [str(v) for v in tanh_slope],
-               "... and the difference to the next entry (the Q15 table's segment slopes)", 16),
+        _array("int32_t", "k_tanh", [str(v) for pair in zip(tanh_base, tanh_slope) for v in pair],
+               f"tanh segments k = 0 .. {Q.TANH_SEGMENTS - 1}, two entries each: tanh(k / 64) in Q15 (rounded to "
+               f"nearest) times 2^{Q.TANH_SEG_BITS} plus the rounding constant to Q{q.fh}, then the difference "
+               f"to the next Q15 entry (the segment's slope)", 8),
     ]
     layer_ctx = []
     src = "ha"

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, REPO_ROOT
+from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, DEFAULT_UNDER_TRAINED, REPO_ROOT
 
 
 # ---------------------------------------------------------------------------- core
@@ -246,8 +246,18 @@ def cmd_faults(args: argparse.Namespace) -> dict:
             onnx = str(Path(tmp) / "policy.onnx")
             export_policy(args.policy, onnx)
             say(f"exported {args.policy} to a temporary ONNX model")
+        early = args.under_trained
+        if early is None and Path(args.policy).resolve() == DEFAULT_POLICY.resolve() and args.onnx is None:
+            early = str(DEFAULT_UNDER_TRAINED) if DEFAULT_UNDER_TRAINED.exists() else None
+        early_onnx = None
+        if early is not None and "under_trained" in cases:
+            from rpod.export.onnx_export import export_policy
+
+            early_onnx = str(Path(tmp) / "under_trained.onnx")
+            export_policy(early, early_onnx)
+            say(f"under_trained: the early checkpoint {early}")
         res = run_campaign(onnx, args.config, args.runs, args.seed, Path(tmp) / "work", cases=cases,
-                           seu_variants=args.seu_variants, log=say)
+                           seu_variants=args.seu_variants, log=say, under_trained_onnx=early_onnx)
     files = write_outputs(res, args.out)
     print(format_table(res))
     print(f"wrote {files['table']}, {files['json']}, {files['figure']}")
@@ -471,9 +481,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=2026)
     p.add_argument("--cases", help="comma-separated subset of the cases (default: all)")
     p.add_argument("--seu-variants", type=int, default=20, help="bit-flip variants compiled (default: %(default)s)")
+    p.add_argument("--under-trained", metavar="POLICY",
+                   help="an early checkpoint of the same training for the under_trained case (default: "
+                        f"{DEFAULT_UNDER_TRAINED.relative_to(REPO_ROOT)} with the shipped policy; otherwise emulated)")
     p.add_argument("--out", default="build/faults", help="folder for faults.md, faults.json, faults_modes.png")
     _add_common(p)
-    p.set_defaults(func=cmd_faults, outputs={"out": "dir"}, inputs=("policy", "onnx", "config"))
+    p.set_defaults(func=cmd_faults, outputs={"out": "dir"}, inputs=("policy", "onnx", "config", "under_trained"))
 
     p = sub.add_parser("rta-cost", help="cost of the generated RTA: host time vs the policy alone, instructions "
                                         "per call (callgrind) over Monte Carlo states and a fuzz corpus")

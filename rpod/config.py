@@ -149,12 +149,15 @@ class Range:
 @dataclass(frozen=True)
 class Penalty:
     """Reward penalty of one constraint per step (rpod.constraints.penalty): weight * s^2 inside the band,
-    weight * (2 s - 1) beyond, s = max(0, (band - h) / band) (band in h's units), at most `cap` (reward units;
-    the optional key penalty_max, absent: no cap)."""
+    weight * (2 s - 1) beyond, s = max(0, (band - (h - margin)) / band) (band and margin in h's units), at
+    most `cap` (reward units; the optional key penalty_max, absent: no cap). The optional margin
+    (penalty_margin_<unit>, default 0) moves the penalty's boundary inside the constraint, which itself
+    stays where the table puts it for every measurement."""
 
     weight: float
     band: float
     cap: float = math.inf
+    margin: float = 0.0   # the penalty sees h - margin: training aims this far inside (key penalty_margin_<unit>)
 
 
 @dataclass(frozen=True)
@@ -196,12 +199,13 @@ def _constraints(top: _Reader) -> Constraints | None:
     penalty: dict[str, Penalty] = {}
     for name, (keys, band_unit) in _CONSTRAINT_KEYS.items():
         r = cs.sub(name)
-        band_key = f"penalty_band_{band_unit}"
-        r.only(keys + ("penalty_weight", band_key, "penalty_max"))
+        band_key, margin_key = f"penalty_band_{band_unit}", f"penalty_margin_{band_unit}"
+        r.only(keys + ("penalty_weight", band_key, "penalty_max", margin_key))
         for k in keys:
             vals[f"{name}.{k}"] = r.num(k, positive=k != "min_range_m", nonneg=True)
         cap = r.num("penalty_max", positive=True) if "penalty_max" in r.table else math.inf
-        penalty[name] = Penalty(r.num("penalty_weight", nonneg=True), r.num(band_key, positive=True), cap)
+        margin = r.num(margin_key, nonneg=True) if margin_key in r.table else 0.0
+        penalty[name] = Penalty(r.num("penalty_weight", nonneg=True), r.num(band_key, positive=True), cap, margin)
     for name in ("corridor", "fov"):
         if not vals[f"{name}.half_angle_deg"] < 90.0:
             raise ConfigError(f"'constraints.{name}.half_angle_deg' must be in (0, 90), "

@@ -179,7 +179,7 @@ def reward_penalty(x: Any, u_sat: Any, x_next: Any, sc: Scenario) -> Any:
     for name, h in funcs.items():
         p = pen[name]
         if p.weight > 0:
-            term = penalty(h(), p.weight, p.band, p.cap)
+            term = penalty(h() - p.margin if p.margin else h(), p.weight, p.band, p.cap)
             total = term if total is None else total + term
     return total
 

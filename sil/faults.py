@@ -11,8 +11,9 @@ Cases and their parameters ([ours] unless stated):
 * nominal: no fault.
 * sign_flip: the output layer's weights and bias negated (patched in the ONNX model, then generated).
 * random_weights: every actor layer re-initialised (PyTorch's default U(-1/sqrt(fan_in), +1/sqrt(fan_in)), seeded).
-* under_trained: an early checkpoint, emulated as the midpoint of the random initialisation above and the
-  trained weights (W = (W_init + W_trained) / 2, every layer).
+* under_trained: an early checkpoint of the same training (`under_trained_onnx`; for the shipped policy
+  models/apollo/under_trained.pt, the recipe's policy after a few updates); without one, emulated as the
+  midpoint of the random initialisation above and the trained weights (W = (W_init + W_trained) / 2).
 * seu: single-event upset, one random bit of one random literal of one dense weight array of the generated
   policy .c flipped (a redraw when the flip gives Inf/NaN); `seu_variants` compiled variants, run i flies
   variant i mod variants.
@@ -341,7 +342,7 @@ def _generate(onnx: Path, out: Path, scenario_path: str) -> Path:
 
 def run_campaign(onnx: str | Path, scenario_path: str, runs: int, seed: int, work: str | Path,
                  cases: tuple[str, ...] = CASES, seu_variants: int = 20, log: Callable[[str], None] | None = None,
-                 trace_runs: int = 4) -> dict:
+                 trace_runs: int = 4, under_trained_onnx: str | Path | None = None) -> dict:
     say = log or (lambda s: None)
     if runs <= 0 or seu_variants <= 0:
         raise InputError(f"runs and SEU variants must be positive (got {runs}, {seu_variants})")
@@ -362,7 +363,11 @@ def run_campaign(onnx: str | Path, scenario_path: str, runs: int, seed: int, wor
         rng = np.random.default_rng([seed, CASES.index(case)])  # a subset of the cases draws as the full campaign
         ctrls, var, notes = [nominal], None, ""
         if case in POLICY_CASES:
-            bad = defective_onnx(Path(onnx), case, work / f"{case}.onnx", seed + CASES.index(case))
+            if case == "under_trained" and under_trained_onnx is not None:
+                bad, notes = Path(under_trained_onnx), "a real early checkpoint"
+            else:
+                bad = defective_onnx(Path(onnx), case, work / f"{case}.onnx", seed + CASES.index(case))
+                notes = "emulated: (random + trained) / 2" if case == "under_trained" else ""
             ctrls = [CRta(_generate(bad, work / f"c_{case}", scenario_path))]
         if case == "seu":
             import shutil
@@ -391,6 +396,8 @@ def run_campaign(onnx: str | Path, scenario_path: str, runs: int, seed: int, wor
             if kind == "policy+rta":
                 result["traces"][case] = {"mode": r["trace"]["mode"].tolist(), "d": r["trace"]["d"].tolist()}
         result["cases"][case] = row
+        if notes:
+            result.setdefault("notes", {})[case] = notes
         say(f"{case:<15} " + "  ".join(f"{k}: docked {row[k]['docked']}, viol {row[k]['violating_runs']}, "
                                         f"coll {row[k]['collisions']}" for k in CONTROLLERS)
             + f"  rta: filtered {row['policy+rta']['filtered_fraction']:.3f}, switches "
@@ -412,6 +419,8 @@ def format_table(res: dict) -> str:
                    f"{s['switches_to_backup']} | {s['runs_with_backup']}") if kind == "policy+rta" else "- | - | - | -"
             lines.append(f"| {case} | {kind} | {s['docked']}/{s['runs']} | {s['collisions']} | {s['violating_runs']} | "
                          + " | ".join(str(s["violations"][k]) for k in CONSTRAINTS) + f" | {rta} |")
+    if res.get("notes"):
+        lines += ["", "Cases: " + "; ".join(f"{c}: {n}" for c, n in res["notes"].items()) + "."]
     return "\n".join(lines)
 
 

@@ -407,3 +407,37 @@ def test_penalty_cap_bounds_each_step_and_is_read_from_the_table():
     t["constraints"]["fov"]["penalty_max"] = 0.0
     with pytest.raises(ConfigError, match=r"constraints\.fov\.penalty_max"):
         scenario_from_table(t)
+
+
+def test_penalty_margin_moves_only_the_training_boundary_inside(sc, rng):
+    """penalty_margin_<unit>: the reward penalises h - margin (training aims inside the constraint); the
+    margins themselves and every measurement stay where the table puts the constraint."""
+    from rpod.constraints import reward_penalty
+
+    t = table()
+    t["constraints"]["plume"]["penalty_margin_N"] = 10.0
+    t["constraints"]["fov"]["penalty_margin_deg"] = 1.0
+    sc2 = scenario_from_table(t)
+    p = sc2.constraints.penalty
+    assert p["plume"].margin == 10.0 and p["fov"].margin == 1.0 and p["speed"].margin == 0.0
+    assert sc.constraints.penalty["plume"].margin == 0.0  # configs/apollo.toml has none
+    # a braking command 75 N inside the plume range: inside the 80 N limit, beyond the 70 N training one
+    x = state_with_port(sc2, (-3.0, 0.0, 0.0))
+    u = np.zeros(6)
+    u[0] = -75.0  # along -x: braking towards the target (the approach axis is +x)
+    h = float(plume_margin(x, u, sc2))
+    assert h == pytest.approx(5.0)
+    only_plume = table()
+    for name in ("speed", "corridor", "fov"):
+        only_plume["constraints"][name]["penalty_weight"] = 0.0
+    only_plume["constraints"]["plume"]["penalty_margin_N"] = 10.0
+    sc3 = scenario_from_table(only_plume)
+    pp = sc3.constraints.penalty["plume"]
+    got = float(reward_penalty(x, u, x, sc3))
+    assert got == pytest.approx(float(penalty(np.array(h - 10.0), pp.weight, pp.band, pp.cap)))
+    assert got > pp.weight  # beyond the training boundary (h - margin < 0): more than the weight
+    only_plume["constraints"]["plume"]["penalty_margin_N"] = 0.0
+    assert float(reward_penalty(x, u, x, scenario_from_table(only_plume))) < pp.weight
+    only_plume["constraints"]["plume"]["penalty_margin_N"] = -1.0
+    with pytest.raises(ConfigError, match=r"constraints\.plume\.penalty_margin_N"):
+        scenario_from_table(only_plume)

@@ -135,16 +135,14 @@ def test_c_tanh_kernel_equals_the_model_over_every_code(model, tmp_path):
 #include <stdio.h>
 #include "rpod_qmlp.h"
 int main(void) {
-    static int32_t base[512];
-    static int16_t slope[512];
+    static int32_t tab[1024];
     uint32_t out_shift; int32_t z; unsigned long long sum = 0u; int k;
     if (scanf("%u", &out_shift) != 1) return 2;
-    for (k = 0; k < 512; ++k) { if (scanf("%d", &base[k]) != 1) return 2; }
-    for (k = 0; k < 512; ++k) { if (scanf("%hd", &slope[k]) != 1) return 2; }
+    for (k = 0; k < 1024; ++k) { if (scanf("%d", &tab[k]) != 1) return 2; }
     for (z = -(9 << 16); z <= (9 << 16); ++z) {
         /* acc >> 1 = z: the per-channel requantisation shift of the kernel */
-        const int16_t a = rpod_q_tanh1(2 * z, 1u, out_shift, base, slope);
-        const int16_t b = rpod_q_tanh1(-2 * z, 1u, out_shift, base, slope);
+        const int16_t a = rpod_q_tanh1(2 * z, 1u, out_shift, tab);
+        const int16_t b = rpod_q_tanh1(-2 * z, 1u, out_shift, tab);
         sum = sum * 1000003ull + (unsigned long long)(uint16_t)a + 7ull * (uint16_t)b;
     }
     printf("%llu\\n", sum);
@@ -158,7 +156,7 @@ int main(void) {
     # the kernel is generated for the model's hidden format (here Q12: out_shift 3)
     for out_shift in (15 - model["q"].fh,):
         base, slope, _ = qcodegen._tanh_tables(out_shift)
-        table = " ".join(str(v) for v in [out_shift, *base, *slope])
+        table = " ".join(str(v) for v in [out_shift, *[e for pair in zip(base, slope) for e in pair]])
         got = subprocess.run([str(exe)], input=table, check=True, capture_output=True, text=True).stdout.strip()
         a, b = Q.tanh_q(z, 15 - out_shift) & 0xFFFF, Q.tanh_q(-z, 15 - out_shift) & 0xFFFF
         want = 0
@@ -306,9 +304,9 @@ def test_bit_identical_on_cortex_m(model, arm_inputs, target, tmp_path, require_
 
 
 def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_tool):
-    """Goal: <= 60,000 instructions per call on Cortex-M3; the DSP build costs less than half its fallback.
-    (The Cortex-M4F goal, <= 25,000, is asserted on the shipped policy in tests/test_pil.py: met by a few
-    dozen instructions there, while this random network of the same shape takes about 25,060.)"""
+    """Goals: <= 60,000 instructions per call on Cortex-M3 and <= 25,000 on Cortex-M4F (the paper's
+    130-88-60 network, here with random weights; the shipped policy in tests/test_pil.py); the DSP build
+    costs less than half its fallback."""
     import qemu_arm
 
     require_tool("arm-none-eabi-gcc")
@@ -319,6 +317,7 @@ def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_
     m4p = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m4p", "cortex-m4f-portable")
     assert len(m3) == len(m4) == len(m4p) == 3
     assert max(m3) <= 60000
+    assert max(m4) <= 25000
     assert max(m4) < 0.5 * min(m4p)
 
 
