@@ -138,3 +138,23 @@ def test_card_command_names_total_steps_only_for_a_run_not_stopped_by_the_table(
     assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 6_553_600) == base + " --total-steps 6553600"
     assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, None) == base
     assert _train_command("configs/apollo.toml", "runs/x", 1, cfg, 13_107_200) == base + " --total-steps 13107200"
+
+
+def test_history_remeasures_under_the_new_files_scenario(tmp_path, monkeypatch):
+    """The shipped v1 policy's scenario has no [constraints]: re-measured for the card of its successor it
+    must be flown under the successor's scenario (the file being shipped, not the one still in --out)."""
+    from rpod.paths import DEFAULT_POLICY
+    from rpod.train import model_card
+
+    hist = DEFAULT_POLICY.parent / "history"
+    tags = json.loads((hist / "index.json").read_text())
+    out = tmp_path / "model"
+    (out / "history" / tags[0]).mkdir(parents=True)
+    for name in ("policy.pt", "results.json"):
+        shutil.copyfile(hist / tags[0] / name, out / "history" / tags[0] / name)
+    (out / "history" / "index.json").write_text(json.dumps(tags[:1]))
+    shutil.copyfile(hist / tags[0] / "policy.pt", out / "policy.pt")  # --out still holds the old policy
+    monkeypatch.setattr(model_card, "REMEASURE", ("test", 2, 7))
+    [h] = model_card.collect_history(out, DEFAULT_POLICY)
+    assert "constraints" in h["remeasured"]["policy"]
+    assert h["remeasured"]["policy"]["constraints"]["fov"]["runs_active"] == 2

@@ -69,7 +69,7 @@ def _remeasure(old_policy: Path, new_policy: Path, progress: bool) -> dict:
     return {"range": rng, "runs": runs, "seed": seed, "policy": summarize(res.policy, sc)}
 
 
-def collect_history(out: Path, progress: bool = False) -> list[dict]:
+def collect_history(out: Path, new_policy: Path, progress: bool = False) -> list[dict]:
     """One compact entry per archived card (oldest first): what it was and what it measured, as shipped and
     re-measured on the testing range under the current policy's scenario, so that constraints it was never
     scored on are measured too (computed once, cached in history/<sha>/remeasured.json)."""
@@ -80,7 +80,7 @@ def collect_history(out: Path, progress: bool = False) -> list[dict]:
         old = json.loads(d.read_text())
         again = d.parent / "remeasured.json"
         if not again.exists() and (d.parent / "policy.pt").exists():
-            write_json(again, _remeasure(d.parent / "policy.pt", out / "policy.pt", progress))
+            write_json(again, _remeasure(d.parent / "policy.pt", new_policy, progress))
         entries.append({
             "sha256": old["sha256"], "folder": str(d.parent.relative_to(out)), "command": old["command"],
             "selected_env_steps": old["selected_env_steps"], "run_wall_time_s": old["run_wall_time_s"],
@@ -134,7 +134,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
     info["warnings"] = dock_warnings(results)
     with output_dir(out):
         archive_previous(out, bundle.sha256)  # only now: nothing moves if the evaluation fails
-        info["history"] = collect_history(out, progress)
+        info["history"] = collect_history(out, src, progress)  # the new file: out/policy.pt is still the old
         with atomic_output(out / "policy.pt") as tmp:
             shutil.copyfile(src, tmp)
         copy_learning_curves(run, out)
