@@ -279,7 +279,9 @@ def filter_sets(c: RtaConstants, x) -> tuple[_Sets, _Sets, bool]:
         ok = False
     # corridor: 4 half-spaces on the look-ahead port position
     p0 = [r_p[i] + v_p[i] * (c.dt + c.lookahead) for i in range(3)]
-    if _norm(p0) <= c.corridor_activation:
+    # the look-ahead point behind the port plane (the last v (dt + lookahead) of the approach): the cone has
+    # no meaning there, contact and the docking gate come first
+    if _norm(p0) <= c.corridor_activation and _dot(p0, c.n_axis) > 0.0:
         b = c.dt * (c.lookahead + 0.5 * c.dt) / c.mass
         now = [r_p[i] + v_p[i] * c.lookahead for i in range(3)]
         k = c.corridor_tan / math.sqrt(2.0)

@@ -1,8 +1,8 @@
 """How the recoverable set R of the RTA (rpod.rta.recoverable) is established: Monte Carlo of the backup.
 
 States are drawn broadly around the approach (port distance 1-20 m, any approach direction within 60 deg
-of the docking axis, any attitude error up to 180 deg, any speed up to the limit, rates up to 8 deg/s per
-axis), the ones inside R are kept, and BACKUP mode as the RTA flies it (rpod.rta.RtaBackup: the baseline,
+of the docking axis, any attitude error up to 180 deg, any speed up to the limit, rates up to R's far-range
+limit per axis), the ones inside R are kept, and BACKUP mode as the RTA flies it (rpod.rta.RtaBackup: the baseline,
 its force through the filter) flies each of them for the test episode on the nominal plant. R is supported where every such run keeps every constraint (margins
 measured at every step, as rpod.montecarlo) and docks; `validate_recoverable` reports the counts and the
 worst margins, and keeps the failing states for inspection.
@@ -27,8 +27,9 @@ def _random_rotation(rng: np.random.Generator, n: int, max_angle: float) -> np.n
     return np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * axis], 1)
 
 
-def sample_states(sc: Scenario, n: int, seed: int) -> np.ndarray:
-    """n broad candidate states (n, 13) around the approach (not yet filtered by R)."""
+def sample_states(sc: Scenario, n: int, seed: int, max_rate_deg_s: float | None = None) -> np.ndarray:
+    """n broad candidate states (n, 13) around the approach (not yet filtered by R); body rates uniform up to
+    max_rate_deg_s per axis (default: R's own far-range limit, so that R is sampled to its edge)."""
     rng = np.random.default_rng(seed)
     c = rta_constants(sc)
     n_axis = np.asarray(c.n_axis)
@@ -46,7 +47,8 @@ def sample_states(sc: Scenario, n: int, seed: int) -> np.ndarray:
     vdir /= np.linalg.norm(vdir, axis=1, keepdims=True)
     vmax = c.speed_v0 + c.speed_k * d
     v = vdir * (rng.uniform(0.0, 1.0, n) * vmax)[:, None]
-    w = rng.uniform(-1.0, 1.0, (n, 3)) * math.radians(8.0)
+    rate = c.recover_rate_far if max_rate_deg_s is None else math.radians(max_rate_deg_s)
+    w = rng.uniform(-1.0, 1.0, (n, 3)) * rate
     return np.concatenate([com, v, q, w], 1)
 
 

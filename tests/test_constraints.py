@@ -163,9 +163,11 @@ def test_reward_penalty_and_zero_weights_leave_the_paper_reward(sc):
         s = max(0.0, (band - h) / band)
         return w * (s * s if s <= 1 else 2 * s - 1)
 
-    # plume: braking 90 N > 80 N: h = -10 N, s = 1.5 -> 2 * (2 * 1.5 - 1)
-    want = pen(hc, 0.1) + pen(hf, 3.0) + 2.0 * (2 * 1.5 - 1)
-    assert pen(-10.0, 20.0) == 2.0 * (2 * 1.5 - 1)
+    # configs/apollo.toml trains 1 deg inside the fov limit and 10 N inside the plume limit (penalty margins):
+    # plume: braking 90 N > 80 N: h = -10 N, the penalty sees h - 10 = -20 N, s = 2 -> 2 * (2 * 2 - 1)
+    assert sc.constraints.penalty["fov"].margin == 1.0 and sc.constraints.penalty["plume"].margin == 10.0
+    want = pen(hc, 0.1) + pen(hf - 1.0, 3.0) + 2.0 * (2 * 2.0 - 1)
+    assert pen(-20.0, 20.0) == 2.0 * (2 * 2.0 - 1)
     assert t["constraint"] == pytest.approx(-want)
 
     tbl = table()
@@ -183,8 +185,10 @@ def test_reward_penalty_and_zero_weights_leave_the_paper_reward(sc):
 
 
 def test_shipped_policy_config_is_kept():
-    """configs/apollo-v1.toml is the table the shipped policy was trained with (stored in policy.pt)."""
-    stored = torch.load(REPO_ROOT / "models" / "apollo" / "policy.pt", weights_only=False)["scenario"]
+    """configs/apollo-v1.toml is the table the v1 policy (shipped until issue 12, now in the model card's
+    history) was trained with (stored in its policy.pt)."""
+    stored = torch.load(REPO_ROOT / "models" / "apollo" / "history" / "c428352714df" / "policy.pt",
+                        weights_only=False)["scenario"]
     v1 = load_scenario(REPO_ROOT / "configs" / "apollo-v1.toml")
     assert tomllib.loads((REPO_ROOT / "configs" / "apollo-v1.toml").read_text()) == stored["table"]
     assert v1.constraints is None and v1.hash == stored["hash"]
@@ -292,10 +296,11 @@ def test_reward_penalty_is_the_sum_of_the_margin_penalties(sc, rng):
     u = rng.uniform(-200, 200, (n, 6))
     xn = step(x, u, 1.0, sc)
     p = sc.constraints.penalty
-    want = (penalty(speed_margin(xn, sc), p["speed"].weight, p["speed"].band, p["speed"].cap)
-            + penalty(corridor_margin(xn, sc), p["corridor"].weight, p["corridor"].band, p["corridor"].cap)
-            + penalty(fov_margin(xn, sc), p["fov"].weight, p["fov"].band, p["fov"].cap)
-            + penalty(plume_margin(x, u, sc), p["plume"].weight, p["plume"].band, p["plume"].cap))
+    def pen(h, name):
+        return penalty(h - p[name].margin, p[name].weight, p[name].band, p[name].cap)
+
+    want = (pen(speed_margin(xn, sc), "speed") + pen(corridor_margin(xn, sc), "corridor")
+            + pen(fov_margin(xn, sc), "fov") + pen(plume_margin(x, u, sc), "plume"))
     assert (want > 0).mean() > 0.3
     np.testing.assert_allclose(reward_penalty(x, u, xn, sc), want, rtol=1e-12)
     got = reward_penalty(torch.from_numpy(x), torch.from_numpy(u), torch.from_numpy(xn), sc).numpy()
@@ -415,12 +420,13 @@ def test_penalty_margin_moves_only_the_training_boundary_inside(sc, rng):
     from rpod.constraints import reward_penalty
 
     t = table()
-    t["constraints"]["plume"]["penalty_margin_N"] = 10.0
-    t["constraints"]["fov"]["penalty_margin_deg"] = 1.0
+    t["constraints"]["plume"]["penalty_margin_N"] = 15.0
+    t["constraints"]["fov"]["penalty_margin_deg"] = 2.0
     sc2 = scenario_from_table(t)
     p = sc2.constraints.penalty
-    assert p["plume"].margin == 10.0 and p["fov"].margin == 1.0 and p["speed"].margin == 0.0
-    assert sc.constraints.penalty["plume"].margin == 0.0  # configs/apollo.toml has none
+    assert p["plume"].margin == 15.0 and p["fov"].margin == 2.0 and p["speed"].margin == 0.0
+    assert table()["constraints"]["speed"].get("penalty_margin_m_s") is None  # absent: 0
+    assert sc.constraints.penalty["plume"].margin == 10.0  # configs/apollo.toml
     # a braking command 75 N inside the plume range: inside the 80 N limit, beyond the 70 N training one
     x = state_with_port(sc2, (-3.0, 0.0, 0.0))
     u = np.zeros(6)

@@ -339,10 +339,13 @@ def test_shipped_policy_int16_docks_in_closed_loop(sc, shipped_q16):
     from rpod.initial import edge_cases, initial_states
     from rpod.montecarlo import simulate
 
+    from rpod.montecarlo import summarize
+
     c = CController(shipped_q16[1])
     x0 = np.concatenate([initial_states(sc, "test", 24, 2026), edge_cases(sc)[::16]])
     res = simulate(c, x0, sc, sc.test_episode_s)
     assert res.docked.all() and not res.collided.any()
+    assert summarize(res, sc)["constraint_violations"] == 0  # and keeps every path constraint (issue 12)
 
 
 def test_sil_takes_the_certified_bound_as_the_int16_tolerance(shipped_q16):

@@ -96,6 +96,19 @@ def test_corridor_filter_steers_back_towards_the_axis(sc, c):
     np.testing.assert_allclose(fr.force, _qp_reference(c, x, f0), atol=1.0)
 
 
+def test_corridor_barrier_ends_where_its_look_ahead_passes_the_port(sc, c):
+    """0.2 m out at 0.095 m/s the 5 s look-ahead point lies behind the port plane: no corridor half-spaces
+    (the filter was infeasible there, in the last step before contact); at 1 m they are still there."""
+    n = np.asarray(c.n_axis)
+    lateral = np.cross(n, [0.0, 0.0, 1.0])
+    for d, expect in ((0.2, 0), (1.0, 4)):
+        x = _state_at_port(sc, d * n + 0.02 * lateral, v=-0.095 * n)
+        _, tight, _ = rta.filter_sets(c, list(x))
+        assert sum(1 for *_, bit in tight.hs if bit == rta.C_CORRIDOR) == expect, d
+    x = _state_at_port(sc, 0.2 * n + 0.02 * lateral, v=-0.095 * n)
+    assert rta.filter_force(c, list(x), [-53.0, 13.0, 1.0]).feasible
+
+
 def test_infeasible_qp_is_never_a_pass_through(sc, c, backup):
     n = np.asarray(c.n_axis)
     x = _state_at_port(sc, 3.0 * n, v=-0.6 * n)  # 0.6 m/s at 3 m: far beyond one period of braking

@@ -74,7 +74,7 @@ def test_short_campaign_rta_keeps_every_constraint(onnx, tmp_path, sc):
         assert r["docked"] == 12, (case, r)
     # the faults bite without the RTA (the comparison is not vacuous)
     assert res["cases"]["sign_flip"]["policy"]["docked"] == 0
-    assert res["cases"]["nominal"]["policy"]["violating_runs"] > 0  # the shipped policy breaks the field of view
+    assert res["cases"]["nominal"]["policy"]["violating_runs"] == 0  # the shipped policy keeps them on its own
     files = faults.write_outputs(res, tmp_path / "out")
     table = (tmp_path / "out" / "faults.md").read_text()
     assert table.count("| policy+rta |") == len(cases)
