@@ -74,7 +74,7 @@ def render_rta(scenario_path: str | os.PathLike, prefix: str, ctype: str, genera
     ctx = {
         "prefix": prefix, "P": prefix.upper(), "T": ctype, "generator": generator, "version": __version__,
         "scenario": sc.name, "scenario_hash": sc.hash,
-        "hysteresis": c.hysteresis_steps, "sweeps": c.filter_sweeps, "max_hs": MAX_HALF_SPACES,
+        "hysteresis": c.hysteresis_steps, "sweeps": c.filter_sweeps, "rollout": c.recover_rollout_steps, "max_hs": MAX_HALF_SPACES,
         "max_doublings": MAX_DOUBLINGS, "dead_reckoning": c.dead_reckoning_steps, "handback": f"{c.handback_min_range:g}",
         "c": type("C", (), cdict),
         "l_max": _lits(tuple(float(v) for v in sc.torque_limit)),
@@ -96,6 +96,8 @@ def render_rta(scenario_path: str | os.PathLike, prefix: str, ctype: str, genera
         "scenario": sc.name, "scenario_hash": sc.hash, "rta": dict(sorted(c.table.items())),
         "filter": {"method": "Dykstra alternating projections, fixed sweeps, exact check after",
                    "sweeps": c.filter_sweeps, "max_half_spaces": MAX_HALF_SPACES},
+        "recoverable": {"method": "hand-built set R0, else a rollout of the backup on the one-step model",
+                        "rollout_steps": c.recover_rollout_steps},
         "modes": {"policy": 0, "filtered": 1, "backup": 2},
     }
     return files, _MAKEFILE_BLOCK.format(prefix=prefix), table

@@ -80,7 +80,7 @@ POLICY_OK, POLICY_WARN_ENVELOPE = 0, 1  # the generated policy's status codes (e
 _RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "dead_reckoning_steps", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
              "corridor_activation_buffer_m", "plume_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
              "recover_rate_deg_s", "recover_rate_far_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
-             "recover_corridor_range_m")
+             "recover_corridor_range_m", "recover_rollout_steps")
 
 
 class RtaConfigError(ConfigError):
@@ -130,6 +130,9 @@ class RtaConstants:
     recover_fov_range: float                  # m: full bound (recover_fov) out to this, then relaxed linearly
     recover_cos_fov: float
     recover_corridor_range: float             # m: corridor cone (extended) applies out to this
+    recover_rollout_steps: int                # periods of the backup rollout that decides R beyond R0
+    corridor_range_c: float = 0.0             # m: the corridor constraint's range (rollout checks)
+    fov_range: float = 0.0                    # m: the field-of-view constraint's outer range
     table: dict = field(repr=False, default_factory=dict)
 
 
@@ -164,7 +167,7 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise RtaConfigError(f"'rta.{k}' must be a finite number, got {v!r}")
         vals[k] = v
-    for k in ("hysteresis_steps", "filter_sweeps", "dead_reckoning_steps"):
+    for k in ("hysteresis_steps", "filter_sweeps", "dead_reckoning_steps", "recover_rollout_steps"):
         if not isinstance(vals[k], int) or not 1 <= vals[k] <= 1000:
             raise RtaConfigError(f"'rta.{k}' must be an integer in [1, 1000], got {vals[k]!r}")
     for k in ("speed_decay", "corridor_decay"):
@@ -200,7 +203,9 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         recover_rate_far=math.radians(float(vals["recover_rate_far_deg_s"])), recover_range=float(vals["recover_range_m"]),
         recover_fov_range=float(vals["recover_fov_range_m"]),
         recover_cos_fov=math.cos(math.radians(float(vals["recover_fov_deg"]))),
-        recover_corridor_range=float(vals["recover_corridor_range_m"]), table=dict(t),
+        recover_corridor_range=float(vals["recover_corridor_range_m"]),
+        recover_rollout_steps=int(vals["recover_rollout_steps"]), corridor_range_c=cs.corridor_range,
+        fov_range=cs.fov_range, table=dict(t),
     )
 
 
@@ -445,6 +450,48 @@ def recoverable(c: RtaConstants, x) -> bool:
     return True
 
 
+def path_ok(c: RtaConstants, x) -> bool:
+    """The state constraints at x (collision box, speed, corridor, field of view — with recover_fov_deg, a
+    margin for the model's first-order attitude), as rpod.constraints scores them: the rollout below must
+    keep every one."""
+    r_p, _ = _port(c, x)
+    d = _norm(r_p)
+    if c.speed_v0 + c.speed_k * d - _norm(x[3:6]) < 0.0:
+        return False
+    port = [r_p[i] + c.port_target[i] for i in range(3)]
+    if all(c.box_lo[i] < port[i] < c.box_hi[i] for i in range(3)):
+        return False
+    if d <= c.corridor_range_c:
+        axial = _dot(r_p, c.n_axis)
+        lat = [r_p[i] - axial * c.n_axis[i] for i in range(3)]
+        if c.corridor_r0 + c.corridor_tan * axial - _norm(lat) < 0.0:
+            return False
+    if c.fov_min_range <= d <= c.fov_range:
+        axis = _rotate(x[6:10], c.port_body)
+        if -_dot(axis, r_p) < c.recover_cos_fov * _norm(c.port_body) * d:
+            return False
+    return True
+
+
+def backup_recovers(c: RtaConstants, x, backup) -> bool:
+    """x in R beyond the hand-built set R0 (recoverable): the backup, flown on the RTA's one-step model
+    (predict) from x with its force limited by the plume half-space (plume_only), keeps every state
+    constraint (the field of view with recover_fov_deg, a margin for the model's first-order attitude) until
+    its port is inside the field of view's min range, or for recover_rollout_steps periods and ends in R0.
+    The backup's recovery is measured on the model rather than assumed: it admits a late, fast turnaround
+    the backup can still finish, and refuses one it cannot."""
+    xk = list(x)
+    for _ in range(c.recover_rollout_steps):
+        u = [float(v) for v in np.asarray(backup(np.asarray(xk, dtype=np.float64))).reshape(6)]
+        u = plume_only(c, xk, u[0:3]) + u[3:6]
+        xk = predict(c, xk, u)
+        if not path_ok(c, xk):
+            return False
+        if _norm(_port(c, xk)[0]) <= c.fov_min_range:
+            return True
+    return recoverable(c, xk)
+
+
 # ------------------------------------------------------------------------------------------ the step
 def backup_command(c: RtaConstants, x, backup) -> list[float]:
     """What BACKUP mode applies: the backup's command, its force through the same filter where that is
@@ -573,7 +620,8 @@ def _decide(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup)
             reason |= R_INFEASIBLE
         else:
             cand = fr.force + u_pol[3:6]
-            if not recoverable(c, predict(c, x, cand)):
+            xn = predict(c, x, cand)
+            if not (recoverable(c, xn) or backup_recovers(c, xn, backup)):
                 reason |= R_UNRECOVERABLE
     if st.mode == MODE_BACKUP:
         near = _norm(_port(c, x)[0]) <= c.handback_min_range

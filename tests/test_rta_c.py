@@ -104,11 +104,14 @@ def test_closed_loop_lockstep_nominal_and_sensor_faults(crta, sc):
     x0 = initial_states(sc, "test", 8, 2026)
     r = closed_loop_lockstep(crta, sc, x0, sc.test_steps)
     assert r["pass"], r
-    assert r["docked"] == 8 and r["calls"] > 500 and r["modes"][0] > 0 and r["modes"][2] > 0
+    # nominal: the shipped policy flies on its own (issue 13's goal: the RTA stays out of the way)
+    assert r["docked"] == 8 and r["calls"] > 500 and r["modes"][0] > 0 and r["modes"][2] == 0
     for case in ("sensor_nan", "sensor_frozen", "dispersions"):
         meas = make_measure(case, 6, np.random.default_rng(5), sc)
         r = closed_loop_lockstep(crta, sc, x0[:6], sc.test_steps, measure=meas)
         assert r["pass"], (case, r)
+        if case != "dispersions":
+            assert r["modes"][2] > 0, case  # bad measurements: the backup flies, C and reference alike
 
 
 def test_c_backup_equals_baseline(crta, sc):
@@ -294,7 +297,8 @@ def test_no_libc_or_libm_and_bounded_loops(rta_dir):
     assert "#include <math.h>" not in src and "malloc" not in src and "while" not in src
     for line in src.splitlines():
         if line.strip().startswith("for ("):
-            # every loop bound is a literal, a macro or n_hs (<= N_HS_MAX: 4 corridor + 1 plume rows at most)
+            # every loop bound is a literal, a macro (sweeps, rollout periods) or n_hs (<= N_HS_MAX: 4 corridor
+            # + 1 plume rows at most)
             assert any(b in line for b in ("< 2", "< 3", "< 4", "< 5", "< 6", "< 12", "< 13", "N_HS_MAX",
-                                           "RTA_FILTER_SWEEPS", "n_hs", "< 10")), line
+                                           "RTA_FILTER_SWEEPS", "RTA_ROLLOUT_STEPS", "n_hs", "< 10")), line
     assert rta_constants  # the constants come from the reference (rta_codegen)

@@ -75,6 +75,7 @@ def test_short_campaign_rta_keeps_every_constraint(onnx, tmp_path, sc):
     # the faults bite without the RTA (the comparison is not vacuous)
     assert res["cases"]["sign_flip"]["policy"]["docked"] == 0
     assert res["cases"]["nominal"]["policy"]["violating_runs"] == 0  # the shipped policy keeps them on its own
+    assert res["cases"]["nominal"]["policy+rta"]["switches_to_backup"] == 0  # ... and the RTA stays out of the way
     files = faults.write_outputs(res, tmp_path / "out")
     table = (tmp_path / "out" / "faults.md").read_text()
     assert table.count("| policy+rta |") == len(cases)
