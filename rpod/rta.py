@@ -131,7 +131,6 @@ class RtaConstants:
     recover_cos_fov: float
     recover_corridor_range: float             # m: corridor cone (extended) applies out to this
     recover_rollout_steps: int                # periods of the backup rollout that decides R beyond R0
-    corridor_range_c: float = 0.0             # m: the corridor constraint's range (rollout checks)
     fov_range: float = 0.0                    # m: the field-of-view constraint's outer range
     table: dict = field(repr=False, default_factory=dict)
 
@@ -204,8 +203,7 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         recover_fov_range=float(vals["recover_fov_range_m"]),
         recover_cos_fov=math.cos(math.radians(float(vals["recover_fov_deg"]))),
         recover_corridor_range=float(vals["recover_corridor_range_m"]),
-        recover_rollout_steps=int(vals["recover_rollout_steps"]), corridor_range_c=cs.corridor_range,
-        fov_range=cs.fov_range, table=dict(t),
+        recover_rollout_steps=int(vals["recover_rollout_steps"]), fov_range=cs.fov_range, table=dict(t),
     )
 
 
@@ -421,33 +419,37 @@ def los_cos_bound(c: RtaConstants, d: float) -> float:
     return c.recover_cos_fov - (c.recover_cos_fov + 1.0) * ((d - c.recover_fov_range) / (c.recover_range - c.recover_fov_range))
 
 
-def recoverable(c: RtaConstants, x) -> bool:
-    """x in R: speed and collision margins >= 0, the corridor cone (extended beyond its range) holds out to
-    recover_corridor_range, body rates within recover_rate (recover_rate_far beyond recover_fov_range), and the line-of-sight cosine >= los_cos_bound(d)
-    while fov min range <= d <= recover_range."""
-    r_p, _ = _port(c, x)
-    d = _norm(r_p)
+def _keeps(c: RtaConstants, x, r_p, d: float, corridor_to: float, fov_to: float, cos_fov: float) -> bool:
+    """Speed and collision margins >= 0, the corridor cone out to corridor_to and the line-of-sight cosine
+    >= cos_fov while fov min range <= d <= fov_to (r_p, d: the port position and distance of x)."""
     if c.speed_v0 + c.speed_k * d - _norm(x[3:6]) < 0.0:
         return False
-    rate = c.recover_rate if d <= c.recover_fov_range else c.recover_rate_far
-    for i in range(3):
-        if not abs(x[10 + i]) <= rate:
-            return False
     port = [r_p[i] + c.port_target[i] for i in range(3)]
     if all(c.box_lo[i] < port[i] < c.box_hi[i] for i in range(3)):
         return False  # inside the keep-out box
-    if d <= c.recover_corridor_range:
+    if d <= corridor_to:
         axial = _dot(r_p, c.n_axis)
         lat = [r_p[i] - axial * c.n_axis[i] for i in range(3)]
         if c.corridor_r0 + c.corridor_tan * axial - _norm(lat) < 0.0:
             return False
-    if c.fov_min_range <= d <= c.recover_range:
+    if c.fov_min_range <= d <= fov_to:
         axis = _rotate(x[6:10], c.port_body)
-        rc_norm = _norm(c.port_body)
-        # cos(angle(axis, -r_p)) = axis . (-r_p) / (|axis| |r_p|) >= bound
-        if -_dot(axis, r_p) < los_cos_bound(c, d) * rc_norm * d:
+        # cos(angle(axis, -r_p)) = axis . (-r_p) / (|axis| |r_p|) >= cos_fov
+        if -_dot(axis, r_p) < cos_fov * _norm(c.port_body) * d:
             return False
     return True
+
+
+def recoverable(c: RtaConstants, x) -> bool:
+    """x in R0: speed and collision margins >= 0, the corridor cone (extended beyond its range) holds out to
+    recover_corridor_range, body rates within recover_rate (recover_rate_far beyond recover_fov_range), and
+    the line-of-sight cosine >= los_cos_bound(d) while fov min range <= d <= recover_range."""
+    r_p, _ = _port(c, x)
+    d = _norm(r_p)
+    rate = c.recover_rate if d <= c.recover_fov_range else c.recover_rate_far
+    if not all(abs(x[10 + i]) <= rate for i in range(3)):
+        return False
+    return _keeps(c, x, r_p, d, c.recover_corridor_range, c.recover_range, los_cos_bound(c, d))
 
 
 def path_ok(c: RtaConstants, x) -> bool:
@@ -456,21 +458,7 @@ def path_ok(c: RtaConstants, x) -> bool:
     keep every one."""
     r_p, _ = _port(c, x)
     d = _norm(r_p)
-    if c.speed_v0 + c.speed_k * d - _norm(x[3:6]) < 0.0:
-        return False
-    port = [r_p[i] + c.port_target[i] for i in range(3)]
-    if all(c.box_lo[i] < port[i] < c.box_hi[i] for i in range(3)):
-        return False
-    if d <= c.corridor_range_c:
-        axial = _dot(r_p, c.n_axis)
-        lat = [r_p[i] - axial * c.n_axis[i] for i in range(3)]
-        if c.corridor_r0 + c.corridor_tan * axial - _norm(lat) < 0.0:
-            return False
-    if c.fov_min_range <= d <= c.fov_range:
-        axis = _rotate(x[6:10], c.port_body)
-        if -_dot(axis, r_p) < c.recover_cos_fov * _norm(c.port_body) * d:
-            return False
-    return True
+    return _keeps(c, x, r_p, d, c.corridor_range, c.fov_range, c.recover_cos_fov)
 
 
 def backup_recovers(c: RtaConstants, x, backup) -> bool:

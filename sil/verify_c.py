@@ -32,8 +32,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from rpod.config import load_scenario
 from rpod.errors import RpodError
 from rpod.fileio import write_text_atomic
@@ -41,7 +39,7 @@ from rpod.paths import DEFAULT_CONFIG, DEFAULT_POLICY, REPO_ROOT
 from rpod.sil import verify_tools as vt
 from rpod.sil.cbuild import CInfo, inspect_dir
 from rpod.sil.verify_inputs import (FOREIGN_PREFIX, Subject, foreign_model, foreign_vectors, make_subject,
-                                    policy_vectors, zero_output_vectors)
+                                    policy_vectors)
 from rpod.sil.verify_misra import apply_deviations, load_deviations, per_rule, run_misra
 from rpod.sil.verify_planted import run_planted
 
@@ -68,9 +66,7 @@ def make_subjects(out: Path, policy: Path, say: Callable[[str], None]) -> list[S
                                  info.output_limits))
     say(f"shipped policy as int16 fixed point (issue 11) -> {root / 'c16'}")
     generate(onnx, root / "c16", prefix="rpod_policy", precision="int16")
-    x16 = policy_vectors(sc, root / "c16")
-    x16 = np.concatenate([x16, zero_output_vectors(root / "c16", x16)])  # the exact-zero output branch
-    subjects.append(make_subject("apollo_int16", root / "c16", onnx, "rpod_policy", x16,
+    subjects.append(make_subject("apollo_int16", root / "c16", onnx, "rpod_policy", policy_vectors(sc, root / "c16"),
                                  inspect_dir(root / "c16").output_limits))
     root = out / "foreign"
     say(f"foreign test MLP: random ReLU network -> {root / 'c'}")

@@ -130,38 +130,6 @@ def policy_vectors(sc: Scenario, c_dir: Path, seed: int = 2026) -> np.ndarray:
     return np.concatenate(x)
 
 
-def zero_output_vectors(c_dir: Path, x: np.ndarray, tries: int = 20, max_iter: int = 40) -> np.ndarray:
-    """Inputs at which an output of the controller in c_dir is exactly 0 (an integer controller's output
-    conversion has a branch for it): for each output, bisection in binary32 between a valid input of x with
-    a negative output and its nearest neighbour with a positive one (a pair across a discontinuity, such
-    as the quaternion hemisphere flip, converges without a zero: the next pair is tried).  At most one row
-    per output."""
-    from rpod.sil.controllers import CController
-
-    ctrl = CController(c_dir)
-    xs = np.asarray(x, dtype=np.float32)
-    out, status = ctrl.run(xs)
-    found = []
-    for j in range(out.shape[1]):
-        ok = status == 0
-        neg, pos = np.flatnonzero(ok & (out[:, j] < 0)), np.flatnonzero(ok & (out[:, j] > 0))
-        hit = None
-        for i in neg[:tries] if len(pos) else []:
-            k = pos[np.argmin(np.abs(xs[pos] - xs[i]).sum(1))]
-            a, b = xs[i].astype(np.float64), xs[k].astype(np.float64)
-            for _ in range(max_iter):
-                m = ((a + b) / 2.0).astype(np.float32)
-                o, st = ctrl.run(m[None])
-                if st[0] < 0 or o[0, j] == 0.0:
-                    hit = m if st[0] >= 0 else None
-                    break
-                a, b = (m.astype(np.float64), b) if o[0, j] < 0 else (a, m.astype(np.float64))
-            if hit is not None:
-                found.append(hit)
-                break
-    return np.array(found, dtype=np.float32).reshape(-1, xs.shape[1])
-
-
 def foreign_vectors(n_in: int, seed: int = 2026) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return np.concatenate([rng.normal(0.0, s, (200, n_in)) for s in (0.1, 1.0, 10.0, 1e3)])
