@@ -4,6 +4,7 @@ import json
 import shutil
 
 import numpy as np
+import torch
 
 from rpod.baseline import BaselineController
 from rpod.evaluation import evaluate_policy
@@ -127,6 +128,21 @@ def test_shipping_over_another_policy_keeps_it_in_the_history(small_policy, tmp_
     third = model_card.write_model_card(runs[1], model, force=True)
     assert third["history"] == second["history"]
     assert json.loads((model / "history" / "index.json").read_text()) == [tag]
+    # the same weights re-trained (another file: only the metadata differs) replace the file, not the history
+    obj = torch.load(runs[1] / "policy.pt", weights_only=False)
+    obj["meta"]["wall_time_s"] += 1.0
+    rerun = tmp_path / "rerun"
+    shutil.copytree(runs[1], rerun)
+    torch.save(obj, rerun / "policy.pt")
+    fourth = model_card.write_model_card(rerun, model, force=True)
+    assert fourth["sha256"] != second["sha256"] and load_policy(model / "policy.pt").sha256 == fourth["sha256"]
+    assert fourth["history"] == second["history"]
+    assert json.loads((model / "history" / "index.json").read_text()) == [tag]
+    # a file with one weight changed is another policy: it is kept
+    obj["actor"]["log_std"] = obj["actor"]["log_std"] + 1.0
+    torch.save(obj, rerun / "policy.pt")
+    fifth = model_card.write_model_card(rerun, model, force=True)
+    assert [h["sha256"] for h in fifth["history"]] == [first["sha256"], fourth["sha256"]]
 
 
 def test_card_command_names_total_steps_only_for_a_run_not_stopped_by_the_table():

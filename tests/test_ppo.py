@@ -121,8 +121,92 @@ def test_edge_test_every_n_updates_and_after_the_last(tmp_path):
     assert tr.best["update"] == 7  # the score grew with each test: the last test won
 
 
+class LateTest:
+    """A selection test whose answers come back late, as from a background process: an answer is ready
+    at the next submit (or when waited for), computed at submit time from the policy as it was then.
+    With `crash_at`, the n-th submit raises (the training process dies there)."""
+
+    def __init__(self, crash_at=None):
+        self.sent, self.crash_at, self.unanswered = 0, crash_at, []
+
+    def submit(self, actor, norm):
+        from concurrent.futures import Future
+
+        class Answer(Future):
+            def result(self, timeout=None):
+                if not self.done():
+                    self.set_result(self.value)
+                return super().result(timeout)
+
+        self.sent += 1
+        if self.sent == self.crash_at:
+            raise KeyboardInterrupt
+        for f in self.unanswered:
+            if not f.done():
+                f.set_result(f.value)
+        f = Answer()
+        f.value = {"docks": 0, "score": evaluate_return(actor, norm, n=16)}
+        self.unanswered.append(f)
+        return f
+
+    def close(self):
+        pass
+
+
+def test_late_selection_results_select_what_an_inline_test_selects_and_resume(tmp_path):
+    """Results taken in update order whenever they arrive: the same best policy and history as the test in
+    the training process; a checkpoint written while a test was out re-sends it on resume."""
+    torch.set_num_threads(1)
+    batch = 64 * 32
+    inline = toy_trainer(tmp_path / "inline", seed=5,
+                         evaluate=lambda actor, norm: {"docks": 0, "score": evaluate_return(actor, norm, n=16)})
+    inline.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    late = toy_trainer(tmp_path / "late", seed=5, evaluate=LateTest())
+    late.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    assert late.best == inline.best and _strip_timing(late.history) == _strip_timing(inline.history)
+    a = torch.load(tmp_path / "inline" / "policy.pt", weights_only=False)
+    b = torch.load(tmp_path / "late" / "policy.pt", weights_only=False)
+    assert b["meta"]["updates"] == a["meta"]["updates"] == inline.best["update"]
+    for k, v in a["actor"].items():
+        torch.testing.assert_close(b["actor"][k], v, rtol=0, atol=0)
+
+    crashed = toy_trainer(tmp_path / "crashed", seed=5, evaluate=LateTest(crash_at=3))
+    with pytest.raises(KeyboardInterrupt):
+        crashed.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    stored = torch.load(tmp_path / "crashed" / "checkpoint.pt", weights_only=False)
+    assert stored["meta"]["updates"] == 2  # checkpoint_every=2, written while the test of update 2 was out
+    assert [p["update"] for p in stored["train_state"]["pending_tests"]] == [2]
+    resumed = toy_trainer(tmp_path / "resumed", seed=5, evaluate=LateTest())
+    resumed.load_checkpoint(tmp_path / "crashed" / "checkpoint.pt")
+    resumed.run_dir = tmp_path / "crashed"
+    resumed.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    assert resumed.best == inline.best
+    assert _strip_timing(resumed.history) == _strip_timing(inline.history)
+
+
+def test_background_edge_test_equals_the_inline_one(sc):
+    """The docking selection test in its worker process answers exactly what it answers in-process."""
+    from rpod.paths import REPO_ROOT
+    from rpod.train.checkpoint import build_actor, load_file, load_policy
+    from rpod.train.selection import BackgroundTest, edge_case_evaluator
+
+    path = REPO_ROOT / "models" / "apollo" / "under_trained.pt"
+    actor = build_actor(load_policy(path, sc))
+    norm = RunningNormalizer(13)
+    norm.load_state_dict(load_file(path)["normalizer"])
+    test = BackgroundTest(sc)
+    try:
+        first, second = test.submit(actor, norm), test.submit(actor, norm)
+        got = [first.result(timeout=120), second.result(timeout=120)]
+    finally:
+        test.close()
+    want = edge_case_evaluator(sc)(actor, norm)
+    assert 0 < want["docks"] < 128 or want["collided"] > 0  # a policy the test tells apart from a perfect one
+    assert got == [want, want]
+
+
 def test_selection_ranks_violations_after_collisions_before_score():
-    from rpod.train.ppo import selection_key
+    from rpod.train.selection import selection_key
 
     base = {"docks": 120, "collided": 0, "violated": 0, "score": -50.0}
     assert selection_key(base) > selection_key({**base, "violated": 1, "score": 1e9})

@@ -36,6 +36,7 @@ class TrainConfig:
     policy_hidden: tuple[int, ...] = (130, 88, 60)
     value_hidden: tuple[int, ...] = (130, 25, 5)
     edge_test_every: int = 1        # updates between deterministic 128-edge-case tests (paper: 1)
+    edge_test_background: bool = True  # run the test in a second process, beside the training (same selection)
     constraint_ramp_updates: int = 1  # path-constraint penalties scaled by min(1, (update + 1) / this) (ours)
     checkpoint_every: int = 5       # updates between checkpoints
     threads: int = 2
@@ -66,7 +67,10 @@ def train_config_from_table(table: dict, **overrides: object) -> TrainConfig:
             if not isinstance(val, (list, tuple)) or not val or not all(isinstance(v, int) and v > 0 for v in val):
                 raise ConfigError(f"'train.{key}' must be a list of positive integers, got {val!r}")
             val = tuple(val)
-        elif isinstance(default, bool) or isinstance(default, int):
+        elif isinstance(default, bool):
+            if not isinstance(val, bool):
+                raise ConfigError(f"'train.{key}' must be true or false, got {val!r}")
+        elif isinstance(default, int):
             if isinstance(val, bool) or not isinstance(val, int) or val <= 0:
                 raise ConfigError(f"'train.{key}' must be a positive integer, got {val!r}")
         elif isinstance(default, float):

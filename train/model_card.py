@@ -39,15 +39,29 @@ HISTORY_DIR = "history"
 REMEASURE = ("test", 1000, 2026)
 
 
-def archive_previous(out: Path, new_sha256: str) -> None:
+def same_policy(a: Path, b: Path) -> bool:
+    """True if two policy files hold the same network and input scaling bit for bit (a run re-trained from
+    its command: only the file's metadata, such as the wall time, differs)."""
+    pa, pb = load_policy(a), load_policy(b)
+    same = lambda x, y: x.dtype == y.dtype and x.shape == y.shape and bool((x == y).all())  # noqa: E731
+    return (pa.actor_state.keys() == pb.actor_state.keys()
+            and all(same(pa.actor_state[k], pb.actor_state[k]) for k in pa.actor_state)
+            and same(pa.obs_mean, pb.obs_mean) and same(pa.obs_std, pb.obs_std) and pa.obs_clip == pb.obs_clip
+            and same(pa.action_limit, pb.action_limit) and pa.scenario_hash == pb.scenario_hash)
+
+
+def archive_previous(out: Path, new_sha256: str, new_policy: Path | None = None) -> None:
     """If `out` holds the card of another policy, keep it: its results.json, MODEL_CARD.md and policy.pt
     are copied to out/history/<sha256[:12]>/ (listed, oldest first, in out/history/index.json). Nothing
-    happens when the card already describes the new file (re-shipping)."""
+    happens when the card already describes the new file (re-shipping) or the new file holds the same
+    weights (`same_policy`: the shipped policy re-trained from its command)."""
     card = out / "results.json"
     if not card.exists():
         return
     old = json.loads(card.read_text())
     if old["sha256"] == new_sha256:
+        return
+    if new_policy is not None and (out / "policy.pt").exists() and same_policy(out / "policy.pt", new_policy):
         return
     dest = out / HISTORY_DIR / old["sha256"][:12]
     dest.mkdir(parents=True, exist_ok=True)
@@ -133,7 +147,7 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
     }
     info["warnings"] = dock_warnings(results)
     with output_dir(out):
-        archive_previous(out, bundle.sha256)  # only now: nothing moves if the evaluation fails
+        archive_previous(out, bundle.sha256, src)  # only now: nothing moves if the evaluation fails
         info["history"] = collect_history(out, src, progress)  # the new file: out/policy.pt is still the old
         with atomic_output(out / "policy.pt") as tmp:
             shutil.copyfile(src, tmp)

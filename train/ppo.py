@@ -17,7 +17,9 @@ The paper's choices, and where rpod departs from them (each a [train] key):
   truncation bootstraps the value of the last state (the time is not observed, so it is not a terminal).
 * A deterministic test on the 128 edge cases keeps the best policy (most docks, ties to the higher mean
   score; rpod ranks fewer collisions, then fewer path-constraint violations, before the score). The paper
-  tests after every update; rpod every `edge_test_every` updates and always after the last one.
+  tests after every update; rpod every `edge_test_every` updates and always after the last one, in a
+  second process beside the training (selection.py; the results are taken in update order, so the
+  selection is the same as in-process).
 * Not in the paper: many parallel envs and short rollouts (num_envs x rollout_steps samples per update),
   minibatch epochs, advantage normalisation, gradient-norm clipping, value targets scaled by a running std
   of returns per stream.
@@ -31,22 +33,23 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from concurrent.futures import Future
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from rpod.config import Scenario
-from rpod.constraints import path_constraints_violated
 from rpod.fileio import write_text_atomic
 from rpod.machine import machine_description
-from rpod.plant import collided, docked, step
-from rpod.reward import TERMS, reward_terms, split_rewards
+from rpod.reward import TERMS
 from rpod.train.checkpoint import CheckpointError, atomic_save, load_file, policy_payload
 from rpod.train.config import TrainConfig
 from rpod.train.networks import Actor, Critic
 from rpod.train.normalizer import RunningNormalizer
-from rpod.train.vec_env import StepResult, TorchVecEnv, edge_case_states
+from rpod.train.selection import (BackgroundTest, Evaluator, SelectionTest, as_selection_test,
+                                  edge_case_evaluator, selection_key)
+from rpod.train.vec_env import StepResult, TorchVecEnv
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 
@@ -99,11 +102,16 @@ class Rollout:
     raw_obs: torch.Tensor  # (T, N, 13) for the normaliser update
 
 
-def selection_key(test: dict) -> tuple:
-    """Best-policy order: most docks, then (ours) fewest collisions, then fewest runs violating a path
-    constraint, then the higher score (paper: docks, then score; a policy may dock after clipping the LM or
-    leaving the corridor, which the paper's order would not rank lower)."""
-    return (test["docks"], -test.get("collided", 0), -test.get("violated", 0), test["score"])
+@dataclass
+class PendingTest:
+    """A policy sent to the selection test whose result the trainer has not taken yet: a copy of what
+    the policy file of that update would hold, and the test's future (None after a resume)."""
+    update: int
+    env_steps: int
+    wall_time: float
+    actor: dict
+    normalizer: dict
+    result: Future | None = None
 
 
 class VecEnv(Protocol):
@@ -120,15 +128,13 @@ class VecEnv(Protocol):
     def load_state_dict(self, s: dict) -> None: ...
 
 
-Evaluator = Callable[[Actor, RunningNormalizer], dict]
-
-
 class PPOTrainer:
-    """PPO on any two-stream VecEnv. `evaluate` (the selection test) returns at least {"docks", "score"};
-    `scenario` identifies what the policy was trained on in the files it writes."""
+    """PPO on any two-stream VecEnv. `evaluate` (the selection test: an Evaluator run inline, or a
+    SelectionTest such as BackgroundTest) returns at least {"docks", "score"}; `scenario` identifies what
+    the policy was trained on in the files it writes."""
 
     def __init__(self, env: VecEnv, cfg: TrainConfig, run_dir: str | Path, gammas: tuple[float, float],
-                 seed: int = 0, evaluate: Evaluator | None = None, scenario: Scenario | None = None,
+                 seed: int = 0, evaluate: Evaluator | SelectionTest | None = None, scenario: Scenario | None = None,
                  action_limit: np.ndarray | None = None) -> None:
         self.sc, self.cfg, self.seed = scenario, cfg, seed
         self.run_dir = Path(run_dir)
@@ -154,6 +160,7 @@ class PPOTrainer:
         self.best = {"docks": -1, "collided": 0, "violated": 0, "score": -math.inf, "update": -1, "env_steps": 0}
         self.history: list[dict] = []
         self.target_steps: int | None = None  # the env steps this run trains to (recorded for --resume)
+        self.pending: list[PendingTest] = []  # sent to the selection test, results not taken yet (in order)
 
     # ---------------------------------------------------------------- rollout
     @property
@@ -267,12 +274,15 @@ class PPOTrainer:
         return {k: float(np.mean(v)) for k, v in stats.items()}
 
     # ---------------------------------------------------------------- files
-    def policy_payload(self, edge: dict | None = None) -> dict:
-        """The policy file of the current actor (format: rpod.train.checkpoint.policy_payload)."""
+    def policy_payload(self, edge: dict | None = None, snapshot: PendingTest | None = None) -> dict:
+        """The policy file of the current actor, or of the update `snapshot` copied (format:
+        rpod.train.checkpoint.policy_payload)."""
+        if snapshot is None:
+            snapshot = self._snapshot()
         meta = {
-            "env_steps": self.env_steps,
-            "updates": self.updates,
-            "wall_time_s": self.wall_time,
+            "env_steps": snapshot.env_steps,
+            "updates": snapshot.update,
+            "wall_time_s": snapshot.wall_time,
             "seed": self.seed,
             "train_config": self.cfg.to_dict(),
             "edge_test": edge or {},
@@ -280,8 +290,12 @@ class PPOTrainer:
             "torch": str(torch.__version__),
             "machine": machine_description(),
         }
-        return policy_payload(self.actor.state_dict(), self.obs_norm.state_dict(), self.action_limit, self.obs_dim,
+        return policy_payload(snapshot.actor, snapshot.normalizer, self.action_limit, self.obs_dim,
                               self.act_dim, self.cfg.policy_hidden, self.sc, meta)
+
+    def _snapshot(self) -> PendingTest:
+        actor = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+        return PendingTest(self.updates, self.env_steps, self.wall_time, actor, self.obs_norm.state_dict())
 
     def save_checkpoint(self) -> None:
         payload = self.policy_payload()
@@ -299,6 +313,9 @@ class PPOTrainer:
             "best": dict(self.best),
             "history": self.history,
             "target_steps": self.target_steps,
+            # policies whose selection test had not come back: a resumed run tests them again
+            "pending_tests": [{"update": p.update, "env_steps": p.env_steps, "wall_time": p.wall_time,
+                               "actor": p.actor, "normalizer": p.normalizer} for p in self.pending],
         }
         atomic_save(payload, self.run_dir / "checkpoint.pt")
 
@@ -328,9 +345,45 @@ class PPOTrainer:
         self.env_steps, self.updates, self.wall_time = meta["env_steps"], meta["updates"], meta["wall_time_s"]
         self.seed = meta.get("seed", self.seed)  # the run's seed, recorded again in the files it writes
         self.target_steps = ts.get("target_steps")
+        self.pending = [PendingTest(**p) for p in ts.get("pending_tests", [])]
 
     def write_history(self) -> None:
         write_text_atomic(self.run_dir / "history.json", json.dumps(self.history))
+
+    # ---------------------------------------------------------------- selection
+    def _policy_of(self, snap: PendingTest) -> tuple[Actor, RunningNormalizer]:
+        """The actor and normaliser of a snapshot, as modules (the current ones are not touched; building
+        an Actor draws its initial weights, so the global generator is put back after)."""
+        with torch.random.fork_rng(devices=[]):
+            actor = Actor(self.obs_dim, self.act_dim, list(self.cfg.policy_hidden), self.cfg.init_log_std)
+        actor.load_state_dict(snap.actor)
+        norm = RunningNormalizer(self.obs_dim, clip=self.cfg.obs_clip)
+        norm.load_state_dict(snap.normalizer)
+        return actor, norm
+
+    def _take_tests(self, writer, wait: bool) -> dict:
+        """Take the selection tests that have come back, in the order they were sent (so the selection is
+        the same wherever and however fast the test runs): keep a better policy, fill in its history row.
+        Returns the newest result taken ({} if none)."""
+        newest: dict = {}
+        while self.pending and (wait or self.pending[0].result.done()):
+            snap = self.pending.pop(0)
+            edge = snap.result.result()
+            if selection_key(edge) > selection_key(self.best):
+                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0),
+                             "violated": edge.get("violated", 0), "score": edge["score"],
+                             "update": snap.update, "env_steps": snap.env_steps}
+                atomic_save(self.policy_payload(edge, snap), self.run_dir / "policy.pt")
+            for row in self.history:
+                if row["update"] == snap.update:
+                    row.update({f"edge_{k}": v for k, v in edge.items()})
+                if row["update"] >= snap.update:
+                    row["best_docks"] = max(row["best_docks"], self.best["docks"])
+            if writer is not None:
+                for k, v in edge.items():
+                    writer.add_scalar(f"train/edge_{k}", v, snap.env_steps)
+            newest = edge
+        return newest
 
     # ---------------------------------------------------------------- main loop
     def train(self, total_steps: int, progress: bool = True, tensorboard: bool = True) -> dict:
@@ -352,55 +405,61 @@ class PPOTrainer:
             bar = tqdm(total=total_steps, initial=min(self.env_steps, total_steps), unit="step",
                        unit_scale=True, desc="ppo", dynamic_ncols=True)
         episodes_total = int(self.history[-1]["episodes"]) if self.history else 0
-        while self.env_steps + cfg.batch_size <= total_steps:
-            t0 = time.perf_counter()
-            ro, ep = self.collect()
-            t_roll = time.perf_counter() - t0
-            st = self.update(ro)
-            last = self.env_steps + cfg.batch_size > total_steps
-            due = self.evaluate is not None and (self.updates % cfg.edge_test_every == 0 or last)
-            edge = self.evaluate(self.actor, self.obs_norm) if due else None
-            if edge is not None and selection_key(edge) > selection_key(self.best):
-                self.best = {"docks": edge["docks"], "collided": edge.get("collided", 0),
-                             "violated": edge.get("violated", 0), "score": edge["score"],
-                             "update": self.updates, "env_steps": self.env_steps}
-                atomic_save(self.policy_payload(edge), self.run_dir / "policy.pt")
-            dt_update = time.perf_counter() - t0
-            self.wall_time += dt_update
-            n_ep = int(ep["length"].numel()) if ep else 0
-            episodes_total += n_ep
-            row = {
-                "update": self.updates, "env_steps": self.env_steps, "episodes": episodes_total,
-                "wall_time_s": self.wall_time, "sps": cfg.batch_size / dt_update,
-                "rollout_sps": cfg.batch_size / t_roll,
-                "lr": self.lr, "clip": self.clip,
-                "constraint_scale": min(1.0, self.updates / cfg.constraint_ramp_updates),  # of this rollout
-                "max_action_std": float(self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().max()),
-                **st,
-            }
-            if n_ep:
-                present = [k for k in TERMS if k in ep]
-                row["score"] = float(sum(ep[k] for k in present).mean())
-                for k in present:
-                    row[f"score_{k}"] = float(ep[k].mean())
-                row["train_dock_rate"] = float(ep["docked"].float().mean())
-                row["episode_len"] = float(ep["length"].float().mean())
-            if edge is not None:
-                row.update({f"edge_{k}": v for k, v in edge.items()})
-            row["best_docks"] = self.best["docks"]
-            self.history.append(row)
-            if writer is not None:
-                for k, v in row.items():
-                    if k != "update":
-                        writer.add_scalar(f"train/{k}", v, self.env_steps)
-            if bar is not None:
-                bar.update(cfg.batch_size)
-                bar.set_postfix(edge=row.get("edge_docks", "-"), best=self.best["docks"],
-                                score=f"{row.get('score', float('nan')):.0f}", kl=f"{st['kl']:.4f}",
-                                dock=f"{row.get('train_dock_rate', 0):.2f}", refresh=False)
-            if self.updates % cfg.checkpoint_every == 0:
-                self.save_checkpoint()
-                self.write_history()
+        tester = as_selection_test(self.evaluate)
+        for p in self.pending:  # a resumed run: the tests its checkpoint had not seen come back
+            p.result = tester.submit(*self._policy_of(p)) if tester is not None else None
+        last_edge: dict = {}
+        try:
+            while self.env_steps + cfg.batch_size <= total_steps:
+                t0 = time.perf_counter()
+                ro, ep = self.collect()
+                t_roll = time.perf_counter() - t0
+                st = self.update(ro)
+                last = self.env_steps + cfg.batch_size > total_steps
+                n_ep = int(ep["length"].numel()) if ep else 0
+                episodes_total += n_ep
+                row = {
+                    "update": self.updates, "env_steps": self.env_steps, "episodes": episodes_total,
+                    "rollout_sps": cfg.batch_size / t_roll,
+                    "lr": self.lr, "clip": self.clip,
+                    "constraint_scale": min(1.0, self.updates / cfg.constraint_ramp_updates),  # of this rollout
+                    "max_action_std": float(self.actor.log_std.detach().clamp(LOG_STD_MIN, LOG_STD_MAX).exp().max()),
+                    **st,
+                }
+                if n_ep:
+                    present = [k for k in TERMS if k in ep]
+                    row["score"] = float(sum(ep[k] for k in present).mean())
+                    for k in present:
+                        row[f"score_{k}"] = float(ep[k].mean())
+                    row["train_dock_rate"] = float(ep["docked"].float().mean())
+                    row["episode_len"] = float(ep["length"].float().mean())
+                row["best_docks"] = self.best["docks"]
+                self.history.append(row)
+                if tester is not None and (self.updates % cfg.edge_test_every == 0 or last):
+                    snap = self._snapshot()
+                    snap.result = tester.submit(self.actor, self.obs_norm)
+                    self.pending.append(snap)
+                # take the finished tests, oldest first; after the last update, wait for all of them
+                last_edge.update(self._take_tests(writer, wait=last))
+                dt_update = time.perf_counter() - t0
+                self.wall_time += dt_update
+                row["wall_time_s"], row["sps"] = self.wall_time, cfg.batch_size / dt_update
+                if writer is not None:
+                    for k, v in row.items():
+                        if k != "update" and not k.startswith("edge_"):
+                            writer.add_scalar(f"train/{k}", v, self.env_steps)
+                if bar is not None:
+                    bar.update(cfg.batch_size)
+                    bar.set_postfix(edge=last_edge.get("docks", "-"), best=self.best["docks"],
+                                    score=f"{row.get('score', float('nan')):.0f}", kl=f"{st['kl']:.4f}",
+                                    dock=f"{row.get('train_dock_rate', 0):.2f}", refresh=False)
+                if self.updates % cfg.checkpoint_every == 0:
+                    self.save_checkpoint()
+                    self.write_history()
+            self._take_tests(writer, wait=True)  # a resumed run with nothing left to train
+        finally:
+            if tester is not None:
+                tester.close()
         if bar is not None:
             bar.close()
         if writer is not None:
@@ -411,45 +470,10 @@ class PPOTrainer:
                 "best": self.best, "run_dir": str(self.run_dir)}
 
 
-def edge_case_evaluator(scenario: Scenario) -> Evaluator:
-    """The paper's selection test: deterministic mean action on the 128 edge cases for a test episode."""
-    x0 = edge_case_states(scenario)
-    limit = torch.tensor(scenario.action_limit)
-
-    @torch.no_grad()
-    def evaluate(actor: Actor, obs_norm: RunningNormalizer) -> dict:
-        sc = scenario
-        x = x0.clone()
-        n = x.shape[0]
-        active = torch.ones(n, dtype=torch.bool)
-        score = torch.zeros(n, dtype=torch.float64)
-        hit = torch.zeros(n, dtype=torch.bool)
-        violated = torch.zeros(n, dtype=torch.bool)  # a path constraint (speed, corridor, fov, plume) had h < 0
-        for _ in range(sc.test_steps):
-            idx = torch.nonzero(active).squeeze(1)
-            if idx.numel() == 0:
-                break
-            xa = x[idx]
-            u = actor(obs_norm.normalize(xa)).to(torch.float64).clamp(-1, 1) * limit
-            xn = step(xa, u, sc.dt, sc)
-            is_docked = docked(xn, sc)
-            r1, r2 = split_rewards(reward_terms(xa, u, xn, sc, is_docked))
-            score[idx] += r1 + r2
-            hit[idx] |= collided(xn, sc)
-            if sc.constraints is not None:
-                violated[idx] |= path_constraints_violated(xa, u, xn, sc)
-            x[idx] = xn
-            active[idx[is_docked]] = False
-        out = {"docks": int((~active).sum()), "score": float(score.mean()), "collided": int(hit.sum())}
-        if sc.constraints is not None:
-            out["violated"] = int(violated.sum())
-        return out
-
-    return evaluate
-
-
 def docking_trainer(scenario: Scenario, cfg: TrainConfig, run_dir: str | Path, seed: int = 0) -> PPOTrainer:
-    """PPO on the vectorised docking env from the training range, with the edge-case selection test."""
+    """PPO on the vectorised docking env from the training range, with the edge-case selection test (in a
+    second process when `cfg.edge_test_background`: it then costs the training loop nothing)."""
     env = TorchVecEnv(scenario, cfg.num_envs, seed=seed, range_name="train")
+    test = BackgroundTest(scenario, cfg.threads) if cfg.edge_test_background else edge_case_evaluator(scenario)
     return PPOTrainer(env, cfg, run_dir, (scenario.gamma1, scenario.gamma2), seed=seed,
-                      evaluate=edge_case_evaluator(scenario), scenario=scenario, action_limit=scenario.action_limit)
+                      evaluate=test, scenario=scenario, action_limit=scenario.action_limit)
