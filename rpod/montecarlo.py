@@ -103,8 +103,11 @@ def summarize(res: MCResult, scenario: Scenario) -> dict:
     r_p, v_p = port_state(xf, scenario)
     steps_mask = np.arange(res.actions.shape[1])[None, :] < res.lengths[:, None]
     act = np.where(steps_mask[..., None], res.actions, 0.0)
-    thrust = np.abs(act[..., 0:3]).sum((1, 2)) * res.dt
+    thrust = np.abs(act[..., 0:3]).sum((1, 2)) * res.dt     # per-axis jets: fuel goes with sum |F_i|
     torque = np.abs(act[..., 3:6]).sum((1, 2)) * res.dt
+    # the paper does not define its expenditure; the Euclidean sum (|F| per step) is reported beside ours
+    thrust_2 = np.linalg.norm(act[..., 0:3], axis=-1).sum(1) * res.dt
+    torque_2 = np.linalg.norm(act[..., 3:6], axis=-1).sum(1) * res.dt
     att = angle_deg(attitude_error(xf[:, 6:10], scenario.q_des))
     out = {
         "runs": int(n),
@@ -114,6 +117,8 @@ def summarize(res: MCResult, scenario: Scenario) -> dict:
         "time_s": _stat(res.lengths * res.dt),
         "thrust_Ns": _stat(thrust),
         "torque_Nms": _stat(torque),
+        "thrust_euclid_Ns": _stat(thrust_2),
+        "torque_euclid_Nms": _stat(torque_2),
         "cross_track_pos_err_m": _stat(np.abs(r_p[:, 1:3])),
         "cross_track_vel_err_m_s": _stat(np.abs(v_p[:, 1:3])),
         "final_vx_m_s": _stat(v_p[:, 0]),
@@ -151,6 +156,8 @@ TABLE_ROWS = (
     ("final_rate_err_deg_s", "Final angular velocity error", "deg/s"),
     ("thrust_Ns", "Total thrust expenditure", "N*s"),
     ("torque_Nms", "Total torque expenditure", "N*m*s"),
+    ("thrust_euclid_Ns", "Thrust expenditure, Euclidean (Σ ‖F‖ dt)", "N*s"),
+    ("torque_euclid_Nms", "Torque expenditure, Euclidean (Σ ‖L‖ dt)", "N*m*s"),
 )
 
 

@@ -58,6 +58,11 @@ def test_baseline_docks_the_testing_range_and_replays(sc, tmp_path):
     # expenditure definition: sum over steps and axes of |u| dt
     thrust = np.nansum(np.abs(d["actions"][:, :, 0:3]), axis=(1, 2)).mean()
     assert s["thrust_Ns"]["mean"] == pytest.approx(thrust)
+    # beside it, the Euclidean sum of |F| dt and |L| dt (the paper does not say which it reports)
+    a = np.nan_to_num(d["actions"])
+    assert s["thrust_euclid_Ns"]["mean"] == pytest.approx(np.sqrt((a[:, :, 0:3] ** 2).sum(-1)).sum(1).mean())
+    assert s["torque_euclid_Nms"]["max"] == pytest.approx(np.sqrt((a[:, :, 3:6] ** 2).sum(-1)).sum(1).max())
+    assert s["thrust_euclid_Ns"]["mean"] < s["thrust_Ns"]["mean"]
     # replay a sample through the independent ODE reference: same end state, same gate verdict
     for i in (0, 17, 42, 99):
         n = int(d["lengths"][i])

@@ -124,9 +124,15 @@ def test_shipping_over_another_policy_keeps_it_in_the_history(small_policy, tmp_
     assert "## History" in card and f"`{tag}` re-measured" in card
     fov = expect["constraints"]["fov"]
     assert "| fov violated (runs) | " in card and f"{fov['runs_violated']}/3" in card
-    # shipping the same file again keeps the history as it is
+    # shipping the same file again keeps the history as it is; a cached re-measurement written before a
+    # table row existed is measured again
+    cache = model / "history" / tag / "remeasured.json"
+    stale = json.loads(cache.read_text())
+    del stale["policy"]["thrust_euclid_Ns"]
+    cache.write_text(json.dumps(stale))
     third = model_card.write_model_card(runs[1], model, force=True)
     assert third["history"] == second["history"]
+    assert "thrust_euclid_Ns" in json.loads(cache.read_text())["policy"]
     assert json.loads((model / "history" / "index.json").read_text()) == [tag]
     # the same weights re-trained (another file: only the metadata differs) replace the file, not the history
     obj = torch.load(runs[1] / "policy.pt", weights_only=False)

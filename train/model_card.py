@@ -93,7 +93,8 @@ def collect_history(out: Path, new_policy: Path, progress: bool = False) -> list
         d = out / HISTORY_DIR / tag / "results.json"
         old = json.loads(d.read_text())
         again = d.parent / "remeasured.json"
-        if not again.exists() and (d.parent / "policy.pt").exists():
+        stale = again.exists() and any(k not in json.loads(again.read_text())["policy"] for k, _, _ in TABLE_ROWS)
+        if (stale or not again.exists()) and (d.parent / "policy.pt").exists():  # stale: written before a row existed
             write_json(again, _remeasure(d.parent / "policy.pt", new_policy, progress))
         entries.append({
             "sha256": old["sha256"], "folder": str(d.parent.relative_to(out)), "command": old["command"],
@@ -247,7 +248,7 @@ def render_card(info: dict) -> str:
 
 
 def _mean(s: dict, key: str) -> str:
-    return format_value(s[key]["mean"])
+    return format_value(s[key]["mean"]) if key in s else "not measured"  # a row added after the file was shipped
 
 
 def _violations(s: dict | None, name: str) -> str:
