@@ -343,10 +343,17 @@ def cmd_pil(args: argparse.Namespace) -> dict:
     sc = load_scenario(args.config)
     targets = list(dict.fromkeys(args.target or ["cortex-m7"]))
     say = None if args.quiet else (lambda s: print(s, flush=True))
-    results = [run_pil(args.c_dir, t, runs=args.runs, seed=args.seed, scenario=sc, log=say) for t in targets]
-    for r in results:
-        print("\n".join(summary_lines(r)))
-    table = table_markdown(results)
+    if args.rta:
+        from rpod.sil import pil_rta
+
+        results = [pil_rta.run_pil_rta(args.c_dir, t, runs=args.runs, seed=args.seed, scenario=sc, log=say)
+                   for t in targets]
+        table = pil_rta.table_markdown(results)
+    else:
+        results = [run_pil(args.c_dir, t, runs=args.runs, seed=args.seed, scenario=sc, log=say) for t in targets]
+        for r in results:
+            print("\n".join(summary_lines(r)))
+        table = table_markdown(results)
     print(table, end="")
     out = {"targets": results, "pass": all(r["pass"] for r in results),
            "failed": [f"{r['target']}.{k}" for r in results for k in r["failed"]], "table_md": table}
@@ -538,6 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=2026)
     p.add_argument("--out", help="write pil.json and pil.md (the per-target table) here")
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario the policy flies (default: %(default)s)")
+    p.add_argument("--rta", action="store_true",
+                   help="fly policy + run-time assurance (<prefix>_rta_step; a directory from `rpod codegen --rta`)")
     _add_common(p)
     p.set_defaults(func=cmd_pil)
 

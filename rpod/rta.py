@@ -28,16 +28,18 @@ inside them passes unchanged), followed by an exact check of the untightened con
 is never applied, the RTA switches to the backup.
 Worst-case cost: FILTER_SWEEPS x (1 ball + 5 half-space + 1 box projections) (~40 flops and one sqrt each).
 
-Recoverable set R (where the backup should recover): the speed and collision margins are >= 0, the corridor
-cone (extended beyond its range) holds out to recover_corridor_range_m, every body rate is within
-recover_rate_deg_s (recover_rate_far_deg_s beyond recover_fov_range_m), and while the port distance d is in
-[fov min range, recover_range_m] the cosine of the line-of-sight angle is at least cos(recover_fov_deg) out
-to recover_fov_range_m, then a bound relaxed linearly to -1 at recover_range_m. rpod.rta_validation measures
-it by flying BACKUP mode from broadly sampled states of R (not every such state recovers: see its result);
-`rpod faults` flies it from the states the policies actually hand over.
+Recoverable set R (where the backup recovers) = R0 or a rollout. R0, hand-built and cheap: the speed and
+collision margins are >= 0, the corridor cone (extended beyond its range) holds out to
+recover_corridor_range_m, every body rate is within recover_rate_deg_s (recover_rate_far_deg_s beyond
+recover_fov_range_m), and while the port distance d is in [fov min range, recover_range_m] the cosine of the
+line-of-sight angle is at least cos(recover_fov_deg) out to recover_fov_range_m, then a bound relaxed linearly
+to -1 at recover_range_m. Outside R0, the backup is flown on the RTA's model from the state (backup_recovers):
+it must keep every state constraint (the line of sight within rollout_fov_deg) until its port is within the
+field of view's min range, or for recover_rollout_steps periods ending in R0. rpod.rta_validation flies
+BACKUP mode from broadly sampled states of R0; `rpod faults` flies it from the states the policies hand over.
 
-The RTA predicts the next state under the command it would apply (translation exact, attitude to first
-order) and switches to the backup when that prediction leaves R.
+The RTA predicts the next state under the command it would apply (translation exact, attitude and rates by
+one midpoint step: `predict`) and switches to the backup when that prediction leaves R.
 
 Switching: to the backup when the policy's status is not OK (error or WARN_ENVELOPE), when the filter is
 infeasible or unverified, or when the predicted next state leaves R; back to the policy path only after
@@ -80,7 +82,7 @@ POLICY_OK, POLICY_WARN_ENVELOPE = 0, 1  # the generated policy's status codes (e
 _RTA_KEYS = ("hysteresis_steps", "handback_min_range_m", "dead_reckoning_steps", "filter_sweeps", "speed_decay", "corridor_decay", "corridor_lookahead_s",
              "corridor_activation_buffer_m", "plume_activation_buffer_m", "tighten_speed_m_s", "tighten_corridor_m", "tighten_plume_N",
              "recover_rate_deg_s", "recover_rate_far_deg_s", "recover_fov_deg", "recover_fov_range_m", "recover_range_m",
-             "recover_corridor_range_m", "recover_rollout_steps")
+             "recover_corridor_range_m", "recover_rollout_steps", "rollout_fov_deg")
 
 
 class RtaConfigError(ConfigError):
@@ -131,6 +133,7 @@ class RtaConstants:
     recover_cos_fov: float
     recover_corridor_range: float             # m: corridor cone (extended) applies out to this
     recover_rollout_steps: int                # periods of the backup rollout that decides R beyond R0
+    rollout_cos_fov: float                    # the rollout's line-of-sight bound: cos(rollout_fov_deg)
     fov_range: float = 0.0                    # m: the field-of-view constraint's outer range
     table: dict = field(repr=False, default_factory=dict)
 
@@ -177,8 +180,12 @@ def rta_constants(sc: Scenario) -> RtaConstants:
             raise RtaConfigError(f"'rta.{k}' must be >= 0, got {vals[k]!r}")
     if not vals["recover_fov_range_m"] < vals["recover_range_m"]:
         raise RtaConfigError("'rta.recover_fov_range_m' must be < 'rta.recover_range_m'")
-    if not 0.0 < vals["recover_fov_deg"] < 90.0:
-        raise RtaConfigError(f"'rta.recover_fov_deg' must be in (0, 90), got {vals['recover_fov_deg']!r}")
+    for k in ("recover_fov_deg", "rollout_fov_deg"):
+        if not 0.0 < vals[k] < 90.0:
+            raise RtaConfigError(f"'rta.{k}' must be in (0, 90), got {vals[k]!r}")
+    if vals["rollout_fov_deg"] > cs.fov_half_angle_deg:
+        raise RtaConfigError(f"'rta.rollout_fov_deg' ({vals['rollout_fov_deg']}) must not exceed the field of view's "
+                             f"half angle ({cs.fov_half_angle_deg} deg): the rollout must keep the constraint")
     n = np.asarray(sc.target_axis, dtype=np.float64)
     e1, e2 = _perp_basis(n)
     return RtaConstants(
@@ -203,7 +210,8 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         recover_fov_range=float(vals["recover_fov_range_m"]),
         recover_cos_fov=math.cos(math.radians(float(vals["recover_fov_deg"]))),
         recover_corridor_range=float(vals["recover_corridor_range_m"]),
-        recover_rollout_steps=int(vals["recover_rollout_steps"]), fov_range=cs.fov_range, table=dict(t),
+        recover_rollout_steps=int(vals["recover_rollout_steps"]),
+        rollout_cos_fov=math.cos(math.radians(float(vals["rollout_fov_deg"]))), fov_range=cs.fov_range, table=dict(t),
     )
 
 
@@ -385,28 +393,42 @@ def plume_only(c: RtaConstants, x, f) -> list[float]:
 
 
 # ------------------------------------------------------------------------------------------ recoverable set
+def _attitude_rates(c: RtaConstants, q, w, torque) -> tuple[list[float], list[float]]:
+    """(q (x) [0, w], w_dot) at attitude q, rates w under the inertial torque: the quaternion rate without its
+    factor 1/2, and Euler's equations w_dot = J^-1 (R(q)^T L - w x J w)."""
+    qw = [-(q[1] * w[0] + q[2] * w[1] + q[3] * w[2]),
+          q[0] * w[0] + q[2] * w[2] - q[3] * w[1],
+          q[0] * w[1] + q[3] * w[0] - q[1] * w[2],
+          q[0] * w[2] + q[1] * w[1] - q[2] * w[0]]
+    lb = _rotate([q[0], -q[1], -q[2], -q[3]], torque)
+    jw = [_dot(c.inertia[i], w) for i in range(3)]
+    g = _cross(w, jw)
+    rhs = [lb[i] - g[i] for i in range(3)]
+    return qw, [_dot(c.inertia_inv[i], rhs) for i in range(3)]
+
+
+def _unit(q) -> list[float]:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return [v / n for v in q]
+
+
 def predict(c: RtaConstants, x, u) -> list[float]:
-    """Next state under the command u over one period: translation exact (ZOH), attitude to first order
-    (q+ = normalise(q + dt/2 q (x) [0, w]), w+ = w + dt J^-1 (R^T L - w x J w))."""
+    """Next state under the command u over one period: translation exact (ZOH); attitude and rates by one
+    midpoint (RK2) step of q_dot = 1/2 q (x) [0, w] and Euler's equations, q renormalised. Flying the backup
+    from the testing range for 90 s against the plant (RK4, 4 substeps), it stays within 1.3 deg of the
+    plant's attitude where a first-order step (q and w advanced with the period's initial rates) drifted up
+    to 83 deg: the rollouts that decide R rely on it (tests/test_rta.py)."""
     r, v, q, w = x[0:3], x[3:6], x[6:10], x[10:13]
     a = [u[i] / c.mass for i in range(3)]
     r1 = [r[i] + v[i] * c.dt + 0.5 * a[i] * c.dt * c.dt for i in range(3)]
     v1 = [v[i] + a[i] * c.dt for i in range(3)]
-    h = 0.5 * c.dt
-    qd = [-(q[1] * w[0] + q[2] * w[1] + q[3] * w[2]),
-          q[0] * w[0] + q[2] * w[2] - q[3] * w[1],
-          q[0] * w[1] + q[3] * w[0] - q[1] * w[2],
-          q[0] * w[2] + q[1] * w[1] - q[2] * w[0]]
-    q1 = [q[i] + h * qd[i] for i in range(4)]
-    qn = math.sqrt(q1[0] * q1[0] + q1[1] * q1[1] + q1[2] * q1[2] + q1[3] * q1[3])
-    q1 = [v_ / qn for v_ in q1]
-    qc = [q[0], -q[1], -q[2], -q[3]]
-    lb = _rotate(qc, u[3:6])
-    J, Ji = c.inertia, c.inertia_inv
-    jw = [_dot(J[i], w) for i in range(3)]
-    g = _cross(w, jw)
-    rhs = [lb[i] - g[i] for i in range(3)]
-    w1 = [w[i] + c.dt * _dot(Ji[i], rhs) for i in range(3)]
+    torque = u[3:6]
+    qw1, wd1 = _attitude_rates(c, q, w, torque)
+    q_mid = _unit([q[i] + 0.25 * c.dt * qw1[i] for i in range(4)])
+    w_mid = [w[i] + 0.5 * c.dt * wd1[i] for i in range(3)]
+    qw2, wd2 = _attitude_rates(c, q_mid, w_mid, torque)
+    q1 = _unit([q[i] + 0.5 * c.dt * qw2[i] for i in range(4)])
+    w1 = [w[i] + c.dt * wd2[i] for i in range(3)]
     return r1 + v1 + q1 + w1
 
 
@@ -453,18 +475,18 @@ def recoverable(c: RtaConstants, x) -> bool:
 
 
 def path_ok(c: RtaConstants, x) -> bool:
-    """The state constraints at x (collision box, speed, corridor, field of view — with recover_fov_deg, a
-    margin for the model's first-order attitude), as rpod.constraints scores them: the rollout below must
+    """The state constraints at x (collision box, speed, corridor, field of view — with rollout_fov_deg, a
+    margin for the model and the navigation error), as rpod.constraints scores them: the rollout below must
     keep every one."""
     r_p, _ = _port(c, x)
     d = _norm(r_p)
-    return _keeps(c, x, r_p, d, c.corridor_range, c.fov_range, c.recover_cos_fov)
+    return _keeps(c, x, r_p, d, c.corridor_range, c.fov_range, c.rollout_cos_fov)
 
 
 def backup_recovers(c: RtaConstants, x, backup) -> bool:
     """x in R beyond the hand-built set R0 (recoverable): the backup, flown on the RTA's one-step model
     (predict) from x with its force limited by the plume half-space (plume_only), keeps every state
-    constraint (the field of view with recover_fov_deg, a margin for the model's first-order attitude) until
+    constraint (the field of view with rollout_fov_deg, a margin for the model) until
     its port is inside the field of view's min range, or for recover_rollout_steps periods and ends in R0.
     The backup's recovery is measured on the model rather than assumed: it admits a late, fast turnaround
     the backup can still finish, and refuses one it cannot."""

@@ -50,8 +50,9 @@ SYSTICK_SLACK_INSTR = 8  # instructions inside the SysTick window that are not t
 class PilSession:
     """The firmware running in QEMU; `step(x)` sends a batch of states and returns what the target computed."""
 
-    def __init__(self, fw: Firmware, info: CInfo, plugin: Path, work: Path, timeout_s: float = 600.0) -> None:
-        self.fw, self.info = fw, info
+    def __init__(self, fw: Firmware, info: CInfo, plugin: Path, work: Path, timeout_s: float = 600.0,
+                 rta: bool = False) -> None:
+        self.fw, self.info, self.rta = fw, info, rta
         self.dtype = np.dtype(info.np_dtype)
         self.counts_path = work / f"icount-{fw.target.name}.txt"
         sock_dir = Path(tempfile.mkdtemp(prefix="rpod-pil-"))  # short path: AF_UNIX limits it to ~100 bytes
@@ -76,12 +77,14 @@ class PilSession:
                 time.sleep(0.02)
         self.sock.settimeout(timeout_s)
         hello = self._recv(8)
-        want = b"PIL1" + bytes([info.n_in, info.n_out, self.dtype.itemsize, 0])
+        want = (b"PILR" if rta else b"PIL1") + bytes([info.n_in, info.n_out, self.dtype.itemsize, 0])
         if hello != want:
             self._fail(f"unexpected greeting {hello!r} (expected {want!r})")
         self.calls = 0
         self.rec = np.dtype([("status", "<i4"), ("out", f"<{self.dtype.str[1:]}", (info.n_out,)),
                              ("ticks", "<u4"), ("stack", "<u4")])
+        self.rta_rec = np.dtype([("status", "<i4"), ("out", f"<{self.dtype.str[1:]}", (info.n_out,)),
+                                 ("info", "<i4", (6,)), ("ticks", "<u4"), ("stack", "<u4")])
 
     def _fail(self, why: str) -> None:
         self.close(kill=True)
@@ -110,6 +113,25 @@ class PilSession:
             recs.append(np.frombuffer(self._recv(self.rec.itemsize * len(part)), dtype=self.rec))
         self.calls += len(a)
         return np.concatenate(recs) if recs else np.zeros(0, self.rec)
+
+    def rta_init(self, n: int) -> None:
+        """<prefix>_rta_init for runs 0 .. n-1 on the target (an RTA firmware)."""
+        self.sock.sendall(b"I" + struct.pack("<H", n))
+        if self._recv(1) != b"K":
+            self._fail(f"the target refused to initialise {n} RTA states")
+
+    def rta_step(self, runs: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """One RTA period for each (run, state): records (status, out, info[6], ticks, stack)."""
+        a = np.ascontiguousarray(x, dtype=self.dtype.newbyteorder("<")).reshape(-1, self.info.n_in)
+        req = np.zeros(len(a), dtype=[("run", "<u2"), ("x", a.dtype, (self.info.n_in,))])
+        req["run"], req["x"] = runs, a
+        recs = []
+        for i in range(0, len(a), MAX_BATCH):
+            part = req[i:i + MAX_BATCH]
+            self.sock.sendall(b"R" + struct.pack("<H", len(part)) + part.tobytes())
+            recs.append(np.frombuffer(self._recv(self.rta_rec.itemsize * len(part)), dtype=self.rta_rec))
+        self.calls += len(a)
+        return np.concatenate(recs) if recs else np.zeros(0, self.rta_rec)
 
     def close(self, kill: bool = False) -> list[int]:
         """End the firmware (exit status 0 expected) and return the instruction count of every call."""

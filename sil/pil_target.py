@@ -79,6 +79,7 @@ class Firmware:
     sizes_firmware: dict[str, int]           # the same for the whole ELF
     stack_usage: list[dict] = field(default_factory=list)   # -fstack-usage lines of the controller
     compile_flags: list[str] = field(default_factory=list)
+    sizes_rta: dict[str, int] | None = None  # the RTA object's sections (an RTA firmware only)
 
     @property
     def step_static_stack(self) -> int | None:
@@ -115,8 +116,8 @@ def _stack_usage(su: Path) -> list[dict]:
     return rows
 
 
-def _call_sites(elf: Path, step: str) -> list[tuple[int, int]]:
-    dis = _run(["arm-none-eabi-objdump", "-d", "--disassemble=measured_step", str(elf)], "objdump of the firmware")
+def _call_sites(elf: Path, step: str, caller: str = "measured_step") -> list[tuple[int, int]]:
+    dis = _run(["arm-none-eabi-objdump", "-d", f"--disassemble={caller}", str(elf)], "objdump of the firmware")
     sites = []
     lines = [ln for ln in dis.splitlines() if re.match(r"^\s+[0-9a-f]+:\s", ln)]
     for i, ln in enumerate(lines):
@@ -125,19 +126,25 @@ def _call_sites(elf: Path, step: str) -> list[tuple[int, int]]:
             after = int(lines[i + 1].split(":")[0], 16)
             sites.append((here, after))
     if not sites:
-        raise PilError(f"{elf.name}: no call of {step} found in measured_step (inlined?)")
+        raise PilError(f"{elf.name}: no call of {step} found in {caller} (inlined?)")
     return sites
 
 
-def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[str, ...] = ()) -> Firmware:
-    """Compile the PIL firmware of the controller in `info.c_dir` for `target` into `work`."""
+def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[str, ...] = (),
+                   rta: bool = False) -> Firmware:
+    """Compile the PIL firmware of the controller in `info.c_dir` for `target` into `work`; with `rta`, the
+    firmware serves `<prefix>_rta_step` (the directory must hold the RTA) and measures that."""
     check_tools()
+    if rta and not info.has_rta:
+        raise PilError(f"{info.c_dir}: no run-time assurance layer (generate it with `rpod codegen --rta SCENARIO.toml`)")
     work.mkdir(parents=True, exist_ok=True)
     cc = ["arm-none-eabi-gcc", *target.cpu_flags, *TARGET_CFLAGS, *extra_cflags]
     defs = [f'-DPIL_HEADER="{info.prefix}.h"', f"-DPIL_STEP={info.prefix}_step", f"-DPIL_N_IN={info.n_in}",
             f"-DPIL_N_OUT={info.n_out}", f"-DPIL_REAL={info.ctype}"]
+    if rta:
+        defs += ["-DPIL_RTA", f'-DPIL_RTA_HEADER="{info.prefix}_rta.h"', f"-DPIL_RTA_PREFIX={info.prefix}"]
     objs = []
-    ctrl_obj = None
+    ctrl_obj = rta_obj = None
     for src in info.sources:  # the flight code as generated, each source its own object (for its sizes)
         obj = work / f"{src.stem}.o"
         _run(cc + ["-fstack-usage", "-I", str(info.c_dir), "-c", str(src), "-o", str(obj)],
@@ -145,6 +152,8 @@ def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[
         objs.append(obj)
         if src.stem == info.prefix:
             ctrl_obj = obj
+        if src.stem == f"{info.prefix}_rta":
+            rta_obj = obj
     for src in ("pil_main.c", "startup_cortexm.c"):
         obj = work / f"{Path(src).stem}.o"
         _run(cc + defs + ["-I", str(info.c_dir), "-c", str(TARGET_DIR / src), "-o", str(obj)],
@@ -154,9 +163,12 @@ def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[
     _run(cc + ["--specs=rdimon.specs", "-nostartfiles", "-T", str(TARGET_DIR / "mps2.ld"), *map(str, objs),
                "-o", str(elf)], f"linking the {target.name} firmware")
     assert ctrl_obj is not None  # inspect_dir guarantees <prefix>.c
-    su = ctrl_obj.with_suffix(".su")
-    return Firmware(target, elf, _call_sites(elf, f"{info.prefix}_step"), section_sizes(ctrl_obj),
-                    section_sizes(elf), _stack_usage(su) if su.is_file() else [], cc)
+    measured = [ctrl_obj] + ([rta_obj] if rta and rta_obj is not None else [])
+    usage = [row for o in measured if o.with_suffix(".su").is_file() for row in _stack_usage(o.with_suffix(".su"))]
+    sites = (_call_sites(elf, f"{info.prefix}_rta_step", "measured_rta_step") if rta
+             else _call_sites(elf, f"{info.prefix}_step"))
+    return Firmware(target, elf, sites, section_sizes(ctrl_obj), section_sizes(elf), usage, cc,
+                    section_sizes(rta_obj) if rta and rta_obj is not None else None)
 
 
 def build_plugin(work: Path) -> Path:

@@ -328,7 +328,8 @@ def test_baseline_cross_track_gains(sc):
 
     g = BaselineController(sc).ref.gains
     np.testing.assert_array_equal(g[0], lqr_reference(sc).gains[0])
-    np.testing.assert_allclose(g[1], dlqr_gain(1.0, 5e-5, 3e-3, 1.0)[0])
+    np.testing.assert_allclose(g[1], dlqr_gain(1.0, sc.baseline["cross_track_q_pos"], sc.baseline["cross_track_q_vel"], 1.0)[0])
+    assert not np.allclose(g[1], lqr_reference(sc).gains[1])  # its own y, z gains, not the reward's
     # the shipped policy's config has no such keys: the old baseline, on the reward's gains
     v1 = load_scenario(REPO_ROOT / "configs" / "apollo-v1.toml")
     np.testing.assert_array_equal(BaselineController(v1).ref.gains, lqr_reference(v1).gains)

@@ -120,3 +120,42 @@ def test_pil_int16_docks_bit_identical_within_the_instruction_goal(pil_int16, ta
     i = r["instructions_per_call"]
     assert MACS / 2 <= i["min"] and i["max"] <= goal  # at least one __smlad or two MLA per two products
     assert r["sizes_controller"][".data"] == 0 and r["sizes_controller"][".bss"] == 0
+
+
+@pytest.fixture(scope="module")
+def pil_rta(apollo_c_dir, sc, tmp_path_factory):
+    """The shipped policy with its RTA flying 4 testing-range runs on Cortex-M7 and Cortex-M4F."""
+    from rpod.config import DEFAULT_CONFIG
+    from rpod.export.codegen import generate
+    from rpod.sil.pil_rta import run_pil_rta
+
+    onnx, _ = apollo_c_dir
+    d = tmp_path_factory.mktemp("pil_rta") / "c"
+    generate(onnx, d, rta_scenario=DEFAULT_CONFIG)
+    out = {t: run_pil_rta(d, t, runs=4, seed=2026, scenario=sc, work_dir=tmp_path_factory.mktemp(t))
+           for t in ("cortex-m7", "cortex-m4f")}
+    # not vacuous: fused multiply-adds (double vfma on the M7) in the target build only must show up
+    out["fused"] = run_pil_rta(d, "cortex-m7", runs=2, seed=2026, scenario=sc, extra_cflags=("-ffp-contract=fast",),
+                               work_dir=tmp_path_factory.mktemp("fused"))
+    return out
+
+
+def test_pil_rta_flies_docking_runs_bit_identical_to_the_host(pil_rta):
+    """Every RTA period on the target equals the host build: command bits, status and the decision."""
+    fused = pil_rta.pop("fused")
+    assert not fused["pass"] and fused["mismatches"] > 0 and fused["mismatch_examples"]
+    for r in pil_rta.values():
+        assert r["pass"], r["failed"]
+        assert r["mismatches"] == 0 and r["docked"] == 4 and r["collided"] == 0
+        assert sum(m["calls"] for m in r["instructions_by_mode"].values()) == r["calls"] >= 4 * 50
+        # the RTA evaluates the policy inside its step: never cheaper than the policy alone (>= its MACs)
+        assert r["instructions_per_call"]["min"] >= MACS
+        assert r["sizes_rta"][".data"] == 0 and r["sizes_rta"][".bss"] == 0
+
+
+def test_pil_rta_costs_more_without_a_double_precision_fpu(pil_rta):
+    """The RTA computes in double: the Cortex-M4F (single-precision FPU) emulates it in software, the
+    Cortex-M7 (FPv5-D16) does not: the same calls take more instructions on the M4F."""
+    m7, m4 = pil_rta["cortex-m7"], pil_rta["cortex-m4f"]
+    assert m7["calls"] == m4["calls"]
+    assert m4["instructions_per_call"]["median"] > 1.5 * m7["instructions_per_call"]["median"]

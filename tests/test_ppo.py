@@ -245,3 +245,27 @@ def test_constraint_ramp_scales_the_penalty_term_of_r1(tmp_path, sc):
     assert bool((full.terms["constraint"][:32] < 0).all()) and bool((full.terms["constraint"][32:] == 0).all())
     torch.testing.assert_close(part.r1, full.r1 - 0.75 * full.terms["constraint"], rtol=0, atol=1e-9)
     torch.testing.assert_close(part.terms["constraint"], full.terms["constraint"], rtol=0, atol=0)
+
+
+def test_training_does_not_read_the_baseline_or_rta_tables(tmp_path):
+    """The shipped policy's stored table may differ from configs/apollo.toml in [baseline] and [rta] only
+    (tests/test_shipped_policy.py) because training never reads them: changing both changes no weight."""
+    import tomllib
+
+    from rpod.config import DEFAULT_CONFIG, scenario_from_table
+    from rpod.train.ppo import docking_trainer
+
+    torch.set_num_threads(1)
+    table = tomllib.loads(DEFAULT_CONFIG.read_text())
+    other = {**table, "baseline": {**table["baseline"], "cross_track_q_pos": 1.0e-3, "att_damping": 0.5},
+             "rta": {**table["rta"], "hysteresis_steps": 99, "rollout_fov_deg": 5.0}}
+    cfg = train_config_from_table(table["train"], num_envs=32, rollout_steps=16, minibatches=2, epochs=2,
+                                  edge_test_every=1, edge_test_background=False)
+    runs = []
+    for i, t in enumerate((table, other)):
+        tr = docking_trainer(scenario_from_table(t), cfg, tmp_path / str(i), seed=4)
+        tr.train(total_steps=2 * cfg.batch_size, progress=False, tensorboard=False)
+        runs.append(tr)
+    for k, v in runs[0].actor.state_dict().items():
+        torch.testing.assert_close(runs[1].actor.state_dict()[k], v, rtol=0, atol=0)
+    assert runs[0].best == runs[1].best

@@ -189,6 +189,30 @@ def test_corrupted_state_is_sanitised(c, backup, sc):
     assert info.mode == rta.MODE_BACKUP and st.switches == 0 and st.clean_steps == 1 and st.have_estimate == 1
 
 
+def test_prediction_follows_the_plant_through_the_backups_turnaround(sc, c, backup):
+    """The rollout that decides R flies the backup on `predict`. Against the plant (RK4, 4 substeps) over 90 s
+    of the backup's 180 deg turnaround and approach from the nominal start and 20 testing-range starts, the
+    predicted attitude stays within 2 deg and the port within 15 cm (measured: 1.3 deg, 9 cm; a first-order
+    step, q and w advanced with the period's initial rates, drifts by up to 83 deg and 1.4 m)."""
+    from rpod.initial import initial_states, nominal_state
+    from rpod.rotations import angle_deg, attitude_error
+
+    starts = [nominal_state(sc), *initial_states(sc, "test", 20, 2026)]
+    worst_deg = worst_port = 0.0
+    for x0 in starts:
+        xm = list(x0)
+        xp = np.asarray(xm)[None]
+        for _ in range(90):
+            u = [float(v) for v in backup(np.asarray(xm)).reshape(6)]
+            xm = rta.predict(c, xm, u)
+            xp = step(xp, np.asarray(u)[None], sc.dt, sc)
+            err = angle_deg(attitude_error(np.asarray(xm[6:10])[None], xp[0, 6:10]))[0]
+            gap = np.linalg.norm(port_position_inertial(np.asarray(xm), sc) - port_position_inertial(xp[0], sc))
+            worst_deg, worst_port = max(worst_deg, float(err)), max(worst_port, float(gap))
+        assert angle_deg(attitude_error(xp[0, 6:10], np.asarray(x0[6:10]))) > 130.0  # it did fly the slew
+    assert worst_deg < 2.0 and worst_port < 0.15, (worst_deg, worst_port)
+
+
 def test_recoverable_set_examples(sc, c):
     n = np.asarray(c.n_axis)
     assert rta.recoverable(c, list(_state_at_port(sc, 2.0 * n, v=-0.05 * n)))
@@ -216,7 +240,8 @@ def test_rta_config_errors(sc):
     with pytest.raises(rta.RtaConfigError, match=r"no \[rta\] table"):
         rta.rta_constants(scenario_from_table(no_rta))
     for key, val, msg in (("filter_sweeps", 0, "integer in"), ("speed_decay", 1.5, r"in \(0, 1\]"),
-                          ("recover_fov_deg", 95.0, r"in \(0, 90\)"), ("typo_key", 1.0, "unknown key")):
+                          ("recover_fov_deg", 95.0, r"in \(0, 90\)"), ("typo_key", 1.0, "unknown key"),
+                          ("rollout_fov_deg", 16.0, "must not exceed the field of view")):
         t = dict(table)
         t["rta"] = {**table["rta"], key: val}
         with pytest.raises(rta.RtaConfigError, match=msg):

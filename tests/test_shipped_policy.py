@@ -33,11 +33,12 @@ def test_policy_file_matches_scenario_and_card(sc):
 
 def test_policy_was_trained_by_the_cards_command(sc):
     """configs/apollo.toml (scenario, [constraints] and [train]) is the table stored in the policy file, so
-    the card's `rpod train --config configs/apollo.toml ...` is the command that trained it. [rta] is left
-    out: training never reads it (the run-time assurance numbers may change under a shipped policy)."""
+    the card's `rpod train --config configs/apollo.toml ...` is the command that trained it. [rta] and
+    [baseline] are left out: training never reads them (the run-time assurance and its backup may change
+    under a shipped policy; the card's baseline rows are those of the policy's own table)."""
     stored = torch.load(POLICY, weights_only=False)
-    now = {k: v for k, v in tomllib.loads(DEFAULT_CONFIG.read_text()).items() if k != "rta"}
-    assert now == {k: v for k, v in stored["scenario"]["table"].items() if k != "rta"}
+    now = {k: v for k, v in tomllib.loads(DEFAULT_CONFIG.read_text()).items() if k not in ("rta", "baseline")}
+    assert now == {k: v for k, v in stored["scenario"]["table"].items() if k not in ("rta", "baseline")}
     assert stored["scenario"]["hash"] == sc.hash
     card = json.loads((POLICY.parent / "results.json").read_text())
     assert card["command"].startswith("rpod train --config configs/apollo.toml ")

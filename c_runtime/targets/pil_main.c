@@ -12,6 +12,9 @@
  *   PIL_STEP    the entry point, e.g. rpod_policy_step
  *   PIL_N_IN, PIL_N_OUT  its input and output counts
  *   PIL_REAL    float or double (the generated precision)
+ * With PIL_RTA defined, the firmware serves the run-time assurance layer instead (`rpod codegen --rta`):
+ *   PIL_RTA_HEADER "rpod_policy_rta.h"; PIL_RTA_PREFIX rpod_policy (its _rta_state, _rta_info, _rta_init and
+ *   _rta_step). It keeps one RTA state per run (at most PIL_RTA_MAX_RUNS), as a flight computer keeps one.
  *
  * Protocol, little-endian, no padding:
  *   target -> host at boot:  "PIL1" u8 n_in u8 n_out u8 sizeof(PIL_REAL) u8 0
@@ -19,6 +22,11 @@
  *                  i32 status, n_out reals, u32 systick ticks, u32 stack bytes
  *   host -> target 'Q': exit(0) (QEMU ends with status 0)
  *   anything else: the target writes 'E' and exits with status 2.
+ * With PIL_RTA the greeting is "PILR" (same fields) and the commands are
+ *   'I' u16 n: initialise the states of runs 0 .. n-1 (n <= PIL_RTA_MAX_RUNS; more: 'E', exit 2); reply 'K'
+ *   'R' u16 n, then n * (u16 run, n_in reals): one RTA period of that run each; per call the reply is
+ *                  i32 status, n_out reals, 6 i32 (the info: mode, reason, active, predicted, policy status,
+ *                  feasible), u32 systick ticks, u32 stack bytes
  *
  * Per call the firmware measures
  *   - ticks: SysTick (processor clock) counts between just before and just after the call. Under
@@ -32,6 +40,18 @@
 #include <string.h>
 
 #include PIL_HEADER
+#ifdef PIL_RTA
+#include PIL_RTA_HEADER
+#define PIL_CAT2(a, b) a##b
+#define PIL_CAT(a, b) PIL_CAT2(a, b)
+#define PIL_RTA_STATE PIL_CAT(PIL_RTA_PREFIX, _rta_state)
+#define PIL_RTA_INFO PIL_CAT(PIL_RTA_PREFIX, _rta_info)
+#define PIL_RTA_INIT PIL_CAT(PIL_RTA_PREFIX, _rta_init)
+#define PIL_RTA_STEP PIL_CAT(PIL_RTA_PREFIX, _rta_step)
+#ifndef PIL_RTA_MAX_RUNS
+#define PIL_RTA_MAX_RUNS 1024u
+#endif
+#endif
 
 /* ----------------------------------------------------------------------------- CMSDK APB UART0 */
 #define UART0_BASE 0x40004000u
@@ -130,10 +150,92 @@ __attribute__((noinline)) static int32_t measured_step(const PIL_REAL *in, PIL_R
     return status;
 }
 
+#ifdef PIL_RTA
+/* One RTA period, measured as measured_step measures the policy. */
+__attribute__((noinline)) static int32_t measured_rta_step(PIL_RTA_STATE *st, const PIL_REAL *in, PIL_REAL *out,
+                                                           PIL_RTA_INFO *info, uint32_t *ticks,
+                                                           uint32_t *stack_bytes)
+{
+    volatile uint32_t *lo;
+    volatile uint32_t *p;
+    uint32_t sp = read_sp();
+    uint32_t t0;
+    uint32_t t1;
+    int32_t status;
+    lo = (volatile uint32_t *)(uintptr_t)((sp - PIL_PAINT_GAP - PIL_PAINT_BYTES) & ~3u);
+    for (p = lo; p < (volatile uint32_t *)(uintptr_t)(sp - PIL_PAINT_GAP); ++p) {
+        *p = PIL_PAINT_WORD;
+    }
+    t0 = SYST_CVR;
+    status = PIL_RTA_STEP(st, in, out, info);
+    t1 = SYST_CVR;
+    *ticks = (t0 - t1) & SYST_MASK;
+    for (p = lo; (p < (volatile uint32_t *)(uintptr_t)sp) && (*p == PIL_PAINT_WORD); ++p) {
+    }
+    *stack_bytes = sp - (uint32_t)(uintptr_t)p;
+    return status;
+}
+
+static PIL_RTA_STATE rta_states[PIL_RTA_MAX_RUNS]; /* the test harness's runs (flight code has no globals) */
+
+/* 'I' and 'R' (see the protocol above); returns 0, or 1 on a malformed request. */
+static int rta_command(uint8_t cmd)
+{
+    uint16_t n;
+    uint16_t k;
+    get_bytes(&n, sizeof n);
+    if (cmd == (uint8_t)'I') {
+        if (n > PIL_RTA_MAX_RUNS) {
+            return 1;
+        }
+        for (k = 0u; k < n; ++k) {
+            PIL_RTA_INIT(&rta_states[k]);
+        }
+        uart_put((uint8_t)'K');
+        return 0;
+    }
+    for (k = 0u; k < n; ++k) {
+        uint16_t run;
+        PIL_REAL in[PIL_N_IN];
+        PIL_REAL out[PIL_N_OUT];
+        PIL_RTA_INFO info;
+        int32_t fields[6];
+        uint32_t ticks;
+        uint32_t stack_bytes;
+        int32_t status;
+        get_bytes(&run, sizeof run);
+        get_bytes(in, sizeof in);
+        if (run >= PIL_RTA_MAX_RUNS) {
+            return 1;
+        }
+        memset(out, 0xA5, sizeof out);
+        memset(&info, 0xA5, sizeof info);
+        status = measured_rta_step(&rta_states[run], in, out, &info, &ticks, &stack_bytes);
+        fields[0] = info.mode;
+        fields[1] = info.reason;
+        fields[2] = info.active;
+        fields[3] = info.predicted;
+        fields[4] = info.policy_status;
+        fields[5] = info.feasible;
+        put_bytes(&status, sizeof status);
+        put_bytes(out, sizeof out);
+        put_bytes(fields, sizeof fields);
+        put_bytes(&ticks, sizeof ticks);
+        put_bytes(&stack_bytes, sizeof stack_bytes);
+    }
+    return 0;
+}
+#endif
+
 int main(void)
 {
+#ifdef PIL_RTA
+    static const uint8_t hello[8] = {'P', 'I', 'L', 'R', (uint8_t)PIL_N_IN, (uint8_t)PIL_N_OUT,
+                                     (uint8_t)sizeof(PIL_REAL), 0u};
+#else
     static const uint8_t hello[8] = {'P', 'I', 'L', '1', (uint8_t)PIL_N_IN, (uint8_t)PIL_N_OUT,
                                      (uint8_t)sizeof(PIL_REAL), 0u};
+#endif
     uart_init();
     SYST_RVR = SYST_MASK;
     SYST_CVR = 0u;
@@ -159,6 +261,13 @@ int main(void)
                 put_bytes(&ticks, sizeof ticks);
                 put_bytes(&stack_bytes, sizeof stack_bytes);
             }
+#ifdef PIL_RTA
+        } else if ((cmd == (uint8_t)'I') || (cmd == (uint8_t)'R')) {
+            if (rta_command(cmd) != 0) {
+                uart_put((uint8_t)'E');
+                exit(2);
+            }
+#endif
         } else if (cmd == (uint8_t)'Q') {
             exit(0);
         } else {
