@@ -47,6 +47,17 @@ def refuse_unknown_keys(table: dict, known: Any, prefix: str = "") -> None:
             raise ConfigError(f"unknown key '{prefix}{key}' (known in {where}: {', '.join(sorted(known))})")
 
 
+def _fraction(r: "_Reader", key: str) -> float:
+    """An optional number in [0, 1] (absent: 0)."""
+    if key not in r.table:
+        r.read.add(key)
+        return 0.0
+    v = r.num(key, nonneg=True)
+    if v > 1.0:
+        raise ConfigError(f"'{r._key(key)}' must be in [0, 1], got {v!r}")
+    return v
+
+
 class _Reader:
     """Typed access to a nested TOML table that reports the full dotted key on error.
 
@@ -272,6 +283,7 @@ class Scenario:
     d: float
     gamma1: float
     gamma2: float
+    d_quality: float  # fraction of the docking bonus scaled by the final state's quality (ours; 0: the paper's)
     # LQR reference design
     lqr_origin_offset: np.ndarray
     lqr_q_pos: np.ndarray
@@ -442,6 +454,7 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
         d=rw.num("d", nonneg=True),
         gamma1=gamma1,
         gamma2=gamma2,
+        d_quality=_fraction(rw, "d_quality"),
         lqr_origin_offset=lq.vec("origin_offset_m", 3),
         lqr_q_pos=lq.vec("q_pos", 3, positive=True),
         lqr_q_vel=lq.vec("q_vel", 3, nonneg=True),

@@ -43,9 +43,10 @@ one midpoint step: `predict`) and switches to the backup when that prediction le
 
 Switching: to the backup when the policy's status is not OK (error or WARN_ENVELOPE), when the filter is
 infeasible or unverified, or when the predicted next state leaves R; back to the policy path only after
-hysteresis_steps x 2^min(k - 1, 6) consecutive periods in which none of these holds (k: switches so far, so a
-policy caught again and again flies less and less), and never with the port within handback_min_range_m
-(the backup that took over the final approach finishes it).
+hysteresis_steps x 2^min(k - 1, 6) consecutive periods in which none of these holds and the state itself is
+in R0 (the backup has finished its turnaround and slowed the rates: a hand-back mid-recovery let a defective
+policy undo it) (k: switches so far, so a policy caught again and again flies less and less), and never with
+the port within handback_min_range_m (the backup that took over the final approach finishes it).
 
 Bad measurements: a NaN/Inf or a frozen one (bit-identical to the previous period's) is not used; BACKUP flies
 on the RTA's own prediction from the last good state and the commands since (dead reckoning, at most
@@ -635,7 +636,10 @@ def _decide(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup)
                 reason |= R_UNRECOVERABLE
     if st.mode == MODE_BACKUP:
         near = _norm(_port(c, x)[0]) <= c.handback_min_range
-        st.clean_steps = st.clean_steps + 1 if reason == 0 and not near else 0
+        # clean only once the state itself is back in the hand-built set R0 (the turnaround done, rates low):
+        # a hand-back mid-recovery let a defective policy undo it
+        settled = recoverable(c, x)
+        st.clean_steps = st.clean_steps + 1 if reason == 0 and not near and settled else 0
         if st.clean_steps < required_clean_steps(c, st.switches):
             reason |= R_HYSTERESIS
     if reason != 0:

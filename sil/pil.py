@@ -103,16 +103,20 @@ class PilSession:
             buf += chunk
         return bytes(buf)
 
+    def _exchange(self, cmd: bytes, req: np.ndarray, rec: np.dtype) -> np.ndarray:
+        """Send the requests in batches of at most MAX_BATCH under `cmd`; the target's records, in order."""
+        recs = []
+        for i in range(0, len(req), MAX_BATCH):
+            part = req[i:i + MAX_BATCH]
+            self.sock.sendall(cmd + struct.pack("<H", len(part)) + part.tobytes())
+            recs.append(np.frombuffer(self._recv(rec.itemsize * len(part)), dtype=rec))
+        self.calls += len(req)
+        return np.concatenate(recs) if recs else np.zeros(0, rec)
+
     def step(self, x: np.ndarray) -> np.ndarray:
         """States (n, n_in) in the controller's precision -> structured records (status, out, ticks, stack)."""
         a = np.ascontiguousarray(x, dtype=self.dtype.newbyteorder("<")).reshape(-1, self.info.n_in)
-        recs = []
-        for i in range(0, len(a), MAX_BATCH):
-            part = a[i:i + MAX_BATCH]
-            self.sock.sendall(b"S" + struct.pack("<H", len(part)) + part.tobytes())
-            recs.append(np.frombuffer(self._recv(self.rec.itemsize * len(part)), dtype=self.rec))
-        self.calls += len(a)
-        return np.concatenate(recs) if recs else np.zeros(0, self.rec)
+        return self._exchange(b"S", a, self.rec)
 
     def rta_init(self, n: int) -> None:
         """<prefix>_rta_init for runs 0 .. n-1 on the target (an RTA firmware)."""
@@ -125,13 +129,7 @@ class PilSession:
         a = np.ascontiguousarray(x, dtype=self.dtype.newbyteorder("<")).reshape(-1, self.info.n_in)
         req = np.zeros(len(a), dtype=[("run", "<u2"), ("x", a.dtype, (self.info.n_in,))])
         req["run"], req["x"] = runs, a
-        recs = []
-        for i in range(0, len(a), MAX_BATCH):
-            part = req[i:i + MAX_BATCH]
-            self.sock.sendall(b"R" + struct.pack("<H", len(part)) + part.tobytes())
-            recs.append(np.frombuffer(self._recv(self.rta_rec.itemsize * len(part)), dtype=self.rta_rec))
-        self.calls += len(a)
-        return np.concatenate(recs) if recs else np.zeros(0, self.rta_rec)
+        return self._exchange(b"R", req, self.rta_rec)
 
     def close(self, kill: bool = False) -> list[int]:
         """End the firmware (exit status 0 expected) and return the instruction count of every call."""

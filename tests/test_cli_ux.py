@@ -81,7 +81,10 @@ def test_resume_keeps_the_runs_target_and_seed_and_says_when_there_is_nothing_to
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "rpod", "train", "--config", str(tiny_config), "--out", str(out),
            "--total-steps", "1200", "--seed", "4", "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT at its default in the child: a harness started in the background (`cmd &`) ignores it, and a
+    # process that starts with SIGINT ignored keeps ignoring it (Python then installs no KeyboardInterrupt)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not (out / "checkpoint.pt").exists():  # written at once, before the first update
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()

@@ -98,6 +98,35 @@ def test_collision_penalty_and_docking_bonus(sc):
     assert t["dock"] == 1000.0 and r2 == 1000.0 and t["collision"] == 0.0
 
 
+def test_docking_bonus_scaled_by_the_final_state_quality(sc):
+    """[reward] d_quality = f: the bonus is d (1 - f e), e the mean of the 3 body rates and the 2 cross-track
+    port velocities over their gate tolerances (each capped at 1); absent (the shipped config): d exactly."""
+    import torch
+
+    from rpod.config import ConfigError, scenario_from_table
+    from rpod.reward import docking_error
+
+    q = sc.q_des
+    x = np.zeros(13)
+    x[6:10] = q
+    x[0:3] = sc.port_target - quat_to_matrix(q) @ sc.port_body
+    x[3] = 0.1
+    x[10:13] = np.radians([0.375, 0.0, 0.0])  # about the docking axis: the port does not move across track
+    x[4] = 0.05
+    assert sc.d_quality == 0.0 and reward_terms(x, np.zeros(6), x, sc)["dock"] == 1000.0
+    e = (0.375 / 0.75 + 0.05 / 0.1) / 5
+    assert float(docking_error(x, sc)) == pytest.approx(e)
+    assert float(docking_error(torch.from_numpy(x), sc)) == pytest.approx(e)
+    table = {**sc.table, "reward": {**sc.table["reward"], "d_quality": 0.5}}
+    sq = scenario_from_table(table)
+    assert reward_terms(x, np.zeros(6), x, sq)["dock"] == pytest.approx(1000.0 * (1 - 0.5 * e))
+    y = x.copy()
+    y[5] = 5.0  # far beyond the gate: capped at 1 (the gate itself fails, so no bonus is paid at all)
+    assert float(docking_error(y, sq)) == pytest.approx(e + 1 / 5)
+    with pytest.raises(ConfigError, match=r"in \[0, 1\]"):
+        scenario_from_table({**sc.table, "reward": {**sc.table["reward"], "d_quality": 1.5}})
+
+
 def test_reward_is_sign_invariant_in_q(sc):
     x = np.zeros(13)
     x[6:10] = quat_from_euler321(np.deg2rad([10.0, 170.0, -5.0]))

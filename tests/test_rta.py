@@ -156,6 +156,29 @@ def test_no_hand_back_near_the_target(sc, c, backup):
         assert info.mode == rta.MODE_BACKUP and info.reason & rta.R_HYSTERESIS
 
 
+def test_no_hand_back_before_the_state_is_back_in_r0(sc, c, backup):
+    """At 7 m, the docking axis 20 deg off the line of sight (outside R0's 12 deg there, inside R through the
+    rollout): the policy's harmless command is accepted in POLICY mode, but after a switch the backup keeps
+    control until the state itself is in R0 again."""
+    from rpod.rotations import quat_mul
+
+    n = np.asarray(c.n_axis)
+    x = _state_at_port(sc, 7.0 * n)
+    q_off = np.array([math.cos(math.radians(10)), 0.0, 0.0, math.sin(math.radians(10))])
+    x[6:10] = quat_mul(q_off, x[6:10])
+    x[0:3] = 7.0 * n + sc.port_target - quat_rotate(x[6:10], sc.port_body)
+    assert not rta.recoverable(c, list(x)) and rta.backup_recovers(c, list(x), backup)
+    _, info = rta.rta_step(c, rta.RtaState(), x, [0.0] * 6, 0, backup)
+    assert info.mode == rta.MODE_POLICY  # the rollout admits it
+    st = rta.RtaState()
+    rta.rta_step(c, st, x, [0.0] * 6, -1, backup)  # a policy error: BACKUP
+    for _ in range(3 * c.hysteresis_steps):
+        x = x.copy()
+        x[1] += 1e-7
+        _, info = rta.rta_step(c, st, x, [0.0] * 6, 0, backup)
+        assert info.mode == rta.MODE_BACKUP and info.reason == rta.R_HYSTERESIS and st.clean_steps == 0
+
+
 def test_dead_reckoning_through_bad_and_frozen_measurements(sc, c, backup):
     x = _state_at_port(sc, 12.0 * np.asarray(c.n_axis), v=-0.1 * np.asarray(c.n_axis))
     st = rta.RtaState()
