@@ -124,29 +124,42 @@ static uint32_t read_sp(void)
     return sp;
 }
 
+/* Fill PIL_PAINT_BYTES below sp with the pattern; returns the far end. Always inlined into the measuring
+ * function: a frame of its own would lie in the region it paints. */
+static inline __attribute__((always_inline)) volatile uint32_t *paint_stack(uint32_t sp)
+{
+    volatile uint32_t *lo = (volatile uint32_t *)(uintptr_t)((sp - PIL_PAINT_GAP - PIL_PAINT_BYTES) & ~3u);
+    volatile uint32_t *p;
+    for (p = lo; p < (volatile uint32_t *)(uintptr_t)(sp - PIL_PAINT_GAP); ++p) {
+        *p = PIL_PAINT_WORD;
+    }
+    return lo;
+}
+
+/* Bytes between the deepest word the call wrote (scanning up from lo) and sp. */
+static inline __attribute__((always_inline)) uint32_t painted_bytes(volatile uint32_t *lo, uint32_t sp)
+{
+    volatile uint32_t *p;
+    for (p = lo; (p < (volatile uint32_t *)(uintptr_t)sp) && (*p == PIL_PAINT_WORD); ++p) {
+    }
+    return sp - (uint32_t)(uintptr_t)p;
+}
+
 /* One call of the controller with its instruction ticks and its stack use. noinline: its frame (and so
  * the painted region) is the same for every call. */
 __attribute__((noinline)) static int32_t measured_step(const PIL_REAL *in, PIL_REAL *out, uint32_t *ticks,
                                                        uint32_t *stack_bytes)
 {
-    volatile uint32_t *lo;
-    volatile uint32_t *p;
     uint32_t sp = read_sp();
+    volatile uint32_t *lo = paint_stack(sp);
     uint32_t t0;
     uint32_t t1;
     int32_t status;
-    lo = (volatile uint32_t *)(uintptr_t)((sp - PIL_PAINT_GAP - PIL_PAINT_BYTES) & ~3u);
-    for (p = lo; p < (volatile uint32_t *)(uintptr_t)(sp - PIL_PAINT_GAP); ++p) {
-        *p = PIL_PAINT_WORD;
-    }
     t0 = SYST_CVR;
     status = PIL_STEP(in, out);
     t1 = SYST_CVR;
     *ticks = (t0 - t1) & SYST_MASK;
-    for (p = lo; (p < (volatile uint32_t *)(uintptr_t)sp) && (*p == PIL_PAINT_WORD); ++p) {
-    }
-    /* bytes between the deepest written word and the caller's sp */
-    *stack_bytes = sp - (uint32_t)(uintptr_t)p;
+    *stack_bytes = painted_bytes(lo, sp);
     return status;
 }
 
@@ -156,23 +169,16 @@ __attribute__((noinline)) static int32_t measured_rta_step(PIL_RTA_STATE *st, co
                                                            PIL_RTA_INFO *info, uint32_t *ticks,
                                                            uint32_t *stack_bytes)
 {
-    volatile uint32_t *lo;
-    volatile uint32_t *p;
     uint32_t sp = read_sp();
+    volatile uint32_t *lo = paint_stack(sp);
     uint32_t t0;
     uint32_t t1;
     int32_t status;
-    lo = (volatile uint32_t *)(uintptr_t)((sp - PIL_PAINT_GAP - PIL_PAINT_BYTES) & ~3u);
-    for (p = lo; p < (volatile uint32_t *)(uintptr_t)(sp - PIL_PAINT_GAP); ++p) {
-        *p = PIL_PAINT_WORD;
-    }
     t0 = SYST_CVR;
     status = PIL_RTA_STEP(st, in, out, info);
     t1 = SYST_CVR;
     *ticks = (t0 - t1) & SYST_MASK;
-    for (p = lo; (p < (volatile uint32_t *)(uintptr_t)sp) && (*p == PIL_PAINT_WORD); ++p) {
-    }
-    *stack_bytes = sp - (uint32_t)(uintptr_t)p;
+    *stack_bytes = painted_bytes(lo, sp);
     return status;
 }
 
