@@ -36,7 +36,8 @@ line-of-sight angle is at least cos(recover_fov_deg) out to recover_fov_range_m,
 to -1 at recover_range_m. Outside R0, the backup is flown on the RTA's model from the state (backup_recovers):
 it must keep every state constraint (the line of sight within rollout_fov_deg) until its port is within the
 field of view's min range, or for recover_rollout_steps periods ending in R0. rpod.rta_validation flies
-BACKUP mode from broadly sampled states of R0; `rpod faults` flies it from the states the policies hand over.
+BACKUP mode on the plant from broadly sampled states: of those the rollout admits 1 in 581 fails, of those
+only R0 admits 76 in 489 (R0 is cheap, not sound); `rpod faults` flies it from the states the policies hand over.
 
 The RTA predicts the next state under the command it would apply (translation exact, attitude and rates by
 one midpoint step: `predict`) and switches to the backup when that prediction leaves R.

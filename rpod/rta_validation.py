@@ -1,5 +1,8 @@
 """How the recoverable set R of the RTA (rpod.rta.recoverable) is established: Monte Carlo of the backup.
 
+`validate_sets` compares the two ways a state enters R: the hand-built set R0 and the backup's rollout on
+the RTA's model (rpod.rta.backup_recovers), each flown from the same sampled states on the plant.
+
 States are drawn broadly around the approach (port distance 1-20 m, any approach direction within 60 deg
 of the docking axis, any attitude error up to 180 deg, any speed up to the limit, rates up to R's far-range
 limit per axis), the ones inside R are kept, and BACKUP mode as the RTA flies it (rpod.rta.RtaBackup: the baseline,
@@ -17,7 +20,8 @@ import numpy as np
 from rpod.config import Scenario
 from rpod.montecarlo import simulate, summarize
 from rpod.rotations import quat_mul, quat_rotate
-from rpod.rta import RtaBackup, recoverable, rta_constants
+from rpod.baseline import BaselineController
+from rpod.rta import RtaBackup, backup_recovers, recoverable, rta_constants
 
 
 def _random_rotation(rng: np.random.Generator, n: int, max_angle: float) -> np.ndarray:
@@ -66,3 +70,28 @@ def validate_recoverable(sc: Scenario, candidates: int, seed: int) -> dict:
     return {"candidates": candidates, "in_R": int(inside.sum()), "docked": s["docked"],
             "collided": s["collided"], "violating_runs": int(viol.sum()),
             "constraints": s["constraints"], "failing_states": x_r[viol | ~res.docked].tolist()}
+
+
+def _failed(res) -> np.ndarray:
+    bad = res.collided | ~res.docked
+    for h in res.margins.values():
+        bad |= np.nanmin(np.where(np.isnan(h), np.inf, h), axis=1) < 0
+    return bad
+
+
+def validate_sets(sc: Scenario, candidates: int, seed: int) -> dict:
+    """For the same sampled states: how many are in R0, how many the rollout admits, and how many of each
+    BACKUP mode (on the plant) fails to recover (a violation, a collision or no docking in the episode)."""
+    c = rta_constants(sc)
+    x = sample_states(sc, candidates, seed)
+    backup = BaselineController(sc)
+    in_r0 = np.array([recoverable(c, list(row)) for row in x])
+    by_rollout = np.array([backup_recovers(c, list(row), backup) for row in x])
+    flown = in_r0 | by_rollout
+    failed = np.zeros(len(x), bool)
+    failed[flown] = _failed(simulate(RtaBackup(sc), x[flown], sc, sc.test_episode_s))
+    out = {"candidates": candidates, "seed": seed}
+    for name, sel in (("r0", in_r0), ("rollout", by_rollout), ("r0_and_rollout", in_r0 & by_rollout),
+                      ("r0_not_rollout", in_r0 & ~by_rollout)):
+        out[name] = {"states": int(sel.sum()), "failed": int((failed & sel).sum())}
+    return out

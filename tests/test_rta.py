@@ -284,3 +284,18 @@ def test_codegen_rta_without_constraints_is_a_one_line_error(small_c_dir, tmp_pa
 def test_shipped_scenario_has_rta():
     c = rta.rta_constants(load_scenario("configs/apollo.toml"))
     assert c.filter_sweeps >= 1 and c.hysteresis_steps >= 1
+
+
+def test_the_rollout_admits_states_the_backup_recovers_on_the_plant(sc):
+    """Independent of the model: BACKUP mode flown on the plant from broadly sampled states (any attitude,
+    speeds up to the limit in any direction, rates up to 6 deg/s). Of the states the rollout admits, 3 of
+    148 fail here (500 candidates; 1 of 581 with 2000 candidates, seed 7); of those only the hand-built R0
+    admits, 15 of 117 (76 of 489): the rollout is the sounder test, and every failure of R0 is a state the
+    rollout refuses."""
+    from rpod.rta_validation import validate_sets
+
+    r = validate_sets(sc, 500, 11)
+    roll, r0_only = r["rollout"], r["r0_not_rollout"]
+    assert roll["states"] >= 100 and roll["failed"] <= 0.05 * roll["states"]
+    assert roll["failed"] / roll["states"] < (r0_only["failed"] / r0_only["states"]) / 3
+    assert r["r0_and_rollout"]["failed"] == 0 and r0_only["failed"] == r["r0"]["failed"]
