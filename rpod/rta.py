@@ -639,8 +639,8 @@ def _decide(c: RtaConstants, st: RtaState, x, u_pol, policy_status: int, backup)
         near = _norm(_port(c, x)[0]) <= c.handback_min_range
         # clean only once the state itself is back in the hand-built set R0 (the turnaround done, rates low):
         # a hand-back mid-recovery let a defective policy undo it
-        settled = recoverable(c, x)
-        st.clean_steps = st.clean_steps + 1 if reason == 0 and not near and settled else 0
+        clean = reason == 0 and not near and recoverable(c, x)
+        st.clean_steps = st.clean_steps + 1 if clean else 0
         if st.clean_steps < required_clean_steps(c, st.switches):
             reason |= R_HYSTERESIS
     if reason != 0:

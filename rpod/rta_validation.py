@@ -1,14 +1,12 @@
-"""How the recoverable set R of the RTA (rpod.rta.recoverable) is established: Monte Carlo of the backup.
+"""How sound the recoverable set R of the RTA is: Monte Carlo of the backup on the plant.
 
-`validate_sets` compares the two ways a state enters R: the hand-built set R0 and the backup's rollout on
-the RTA's model (rpod.rta.backup_recovers), each flown from the same sampled states on the plant.
-
-States are drawn broadly around the approach (port distance 1-20 m, any approach direction within 60 deg
-of the docking axis, any attitude error up to 180 deg, any speed up to the limit, rates up to R's far-range
-limit per axis), the ones inside R are kept, and BACKUP mode as the RTA flies it (rpod.rta.RtaBackup: the baseline,
-its force through the filter) flies each of them for the test episode on the nominal plant. R is supported where every such run keeps every constraint (margins
-measured at every step, as rpod.montecarlo) and docks; `validate_recoverable` reports the counts and the
-worst margins, and keeps the failing states for inspection.
+`validate_sets` compares the two ways a state enters R, the hand-built set R0 (rpod.rta.recoverable) and the
+backup's rollout on the RTA's model (rpod.rta.backup_recovers). States are drawn broadly around the approach
+(port distance 1-20 m, any approach direction within 60 deg of the docking axis, any attitude error up to
+180 deg, any speed up to the limit, rates up to R's far-range limit per axis), and BACKUP mode as the RTA
+flies it (rpod.rta.RtaBackup: the baseline, its force through the filter) flies each admitted one for the
+test episode on the nominal plant; a run fails on a constraint violation (margins at every step, as
+rpod.montecarlo), a collision or no docking.
 """
 
 from __future__ import annotations
@@ -18,7 +16,7 @@ import math
 import numpy as np
 
 from rpod.config import Scenario
-from rpod.montecarlo import simulate, summarize
+from rpod.montecarlo import simulate
 from rpod.rotations import quat_mul, quat_rotate
 from rpod.baseline import BaselineController
 from rpod.rta import RtaBackup, backup_recovers, recoverable, rta_constants
@@ -54,22 +52,6 @@ def sample_states(sc: Scenario, n: int, seed: int, max_rate_deg_s: float | None 
     rate = c.recover_rate_far if max_rate_deg_s is None else math.radians(max_rate_deg_s)
     w = rng.uniform(-1.0, 1.0, (n, 3)) * rate
     return np.concatenate([com, v, q, w], 1)
-
-
-def validate_recoverable(sc: Scenario, candidates: int, seed: int) -> dict:
-    """Fly the backup from the candidates inside R; counts of docks, violations, collisions."""
-    c = rta_constants(sc)
-    x = sample_states(sc, candidates, seed)
-    inside = np.array([recoverable(c, row) for row in x])
-    x_r = x[inside]
-    res = simulate(RtaBackup(sc), x_r, sc, sc.test_episode_s)
-    s = summarize(res, sc)
-    viol = np.zeros(len(x_r), bool)
-    for h in res.margins.values():
-        viol |= np.nanmin(np.where(np.isnan(h), np.inf, h), axis=1) < 0
-    return {"candidates": candidates, "in_R": int(inside.sum()), "docked": s["docked"],
-            "collided": s["collided"], "violating_runs": int(viol.sum()),
-            "constraints": s["constraints"], "failing_states": x_r[viol | ~res.docked].tolist()}
 
 
 def _failed(res) -> np.ndarray:

@@ -26,10 +26,8 @@ from rpod.plant import collided, docked, step
 from rpod.rta import MODE_NAMES
 from rpod.sil.cbuild import CBuildError, inspect_dir
 from rpod.sil.pil import MISMATCH_EXAMPLES, PilSession, _dist
-from rpod.sil.pil_target import PilError, build_firmware, build_plugin, get_target
+from rpod.sil.pil_target import RTA_MAX_RUNS, PilError, build_firmware, build_plugin, get_target
 from rpod.sil.rta import CRta
-
-MAX_RUNS = 1024  # PIL_RTA_MAX_RUNS of the firmware
 
 
 def run_pil_rta(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20, seed: int = 2026,
@@ -41,8 +39,8 @@ def run_pil_rta(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int =
     say = log or (lambda s: None)
     if scenario is None:
         raise PilError("PIL of the RTA needs the scenario it flies (pass scenario=)")
-    if not 0 < runs <= MAX_RUNS:
-        raise PilError(f"runs must be in 1 .. {MAX_RUNS} (one RTA state per run on the target), got {runs}")
+    if not 0 < runs <= RTA_MAX_RUNS:
+        raise PilError(f"runs must be in 1 .. {RTA_MAX_RUNS} (one RTA state per run on the target), got {runs}")
     sc = scenario
     tgt = get_target(target)
     try:

@@ -130,6 +130,9 @@ def _call_sites(elf: Path, step: str, caller: str = "measured_step") -> list[tup
     return sites
 
 
+RTA_MAX_RUNS = 1024  # RTA states the firmware keeps (one per run), PIL_RTA_MAX_RUNS of pil_main.c
+
+
 def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[str, ...] = (),
                    rta: bool = False) -> Firmware:
     """Compile the PIL firmware of the controller in `info.c_dir` for `target` into `work`; with `rta`, the
@@ -142,7 +145,8 @@ def build_firmware(info: CInfo, target: Target, work: Path, extra_cflags: tuple[
     defs = [f'-DPIL_HEADER="{info.prefix}.h"', f"-DPIL_STEP={info.prefix}_step", f"-DPIL_N_IN={info.n_in}",
             f"-DPIL_N_OUT={info.n_out}", f"-DPIL_REAL={info.ctype}"]
     if rta:
-        defs += ["-DPIL_RTA", f'-DPIL_RTA_HEADER="{info.prefix}_rta.h"', f"-DPIL_RTA_PREFIX={info.prefix}"]
+        defs += ["-DPIL_RTA", f'-DPIL_RTA_HEADER="{info.prefix}_rta.h"', f"-DPIL_RTA_PREFIX={info.prefix}",
+                 f"-DPIL_RTA_MAX_RUNS={RTA_MAX_RUNS}u"]
     objs = []
     ctrl_obj = rta_obj = None
     for src in info.sources:  # the flight code as generated, each source its own object (for its sizes)

@@ -142,9 +142,9 @@ def pil_rta(apollo_c_dir, sc, tmp_path_factory):
 
 def test_pil_rta_flies_docking_runs_bit_identical_to_the_host(pil_rta):
     """Every RTA period on the target equals the host build: command bits, status and the decision."""
-    fused = pil_rta.pop("fused")
+    fused = pil_rta["fused"]
     assert not fused["pass"] and fused["mismatches"] > 0 and fused["mismatch_examples"]
-    for r in pil_rta.values():
+    for r in (pil_rta["cortex-m7"], pil_rta["cortex-m4f"]):
         assert r["pass"], r["failed"]
         assert r["mismatches"] == 0 and r["docked"] == 4 and r["collided"] == 0
         assert sum(m["calls"] for m in r["instructions_by_mode"].values()) == r["calls"] >= 4 * 50

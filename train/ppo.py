@@ -47,7 +47,7 @@ from rpod.train.checkpoint import CheckpointError, atomic_save, load_file, polic
 from rpod.train.config import TrainConfig
 from rpod.train.networks import Actor, Critic
 from rpod.train.normalizer import RunningNormalizer
-from rpod.train.selection import (BackgroundTest, Evaluator, SelectionTest, as_selection_test,
+from rpod.train.selection import (BackgroundTest, Evaluator, SelectionTest, as_selection_test, build_policy,
                                   edge_case_evaluator, selection_key)
 from rpod.train.vec_env import StepResult, TorchVecEnv
 
@@ -352,14 +352,8 @@ class PPOTrainer:
 
     # ---------------------------------------------------------------- selection
     def _policy_of(self, snap: PendingTest) -> tuple[Actor, RunningNormalizer]:
-        """The actor and normaliser of a snapshot, as modules (the current ones are not touched; building
-        an Actor draws its initial weights, so the global generator is put back after)."""
-        with torch.random.fork_rng(devices=[]):
-            actor = Actor(self.obs_dim, self.act_dim, list(self.cfg.policy_hidden), self.cfg.init_log_std)
-        actor.load_state_dict(snap.actor)
-        norm = RunningNormalizer(self.obs_dim, clip=self.cfg.obs_clip)
-        norm.load_state_dict(snap.normalizer)
-        return actor, norm
+        """The actor and normaliser of a snapshot, as modules (the current ones are not touched)."""
+        return build_policy((self.obs_dim, self.act_dim, list(self.cfg.policy_hidden)), snap.actor, snap.normalizer)
 
     def _take_tests(self, writer, wait: bool) -> dict:
         """Take the selection tests that have come back, in the order they were sent (so the selection is
@@ -406,8 +400,10 @@ class PPOTrainer:
                        unit_scale=True, desc="ppo", dynamic_ncols=True)
         episodes_total = int(self.history[-1]["episodes"]) if self.history else 0
         tester = as_selection_test(self.evaluate)
+        if tester is None:
+            self.pending.clear()  # no selection test in this run: nothing to wait for
         for p in self.pending:  # a resumed run: the tests its checkpoint had not seen come back
-            p.result = tester.submit(*self._policy_of(p)) if tester is not None else None
+            p.result = tester.submit(*self._policy_of(p))
         last_edge: dict = {}
         try:
             while self.env_steps + cfg.batch_size <= total_steps:

@@ -95,15 +95,17 @@ class InlineTest:
         pass
 
 
-def _run_in_worker(evaluate: Evaluator, shape: tuple[int, int, list[int]], actor_state: dict,
-                   norm_state: dict) -> dict:
+def build_policy(shape: tuple[int, int, list[int]], actor_state: dict,
+                 norm_state: dict) -> tuple[Actor, RunningNormalizer]:
+    """The actor and normaliser of copied states, as modules. Building an Actor draws initial weights:
+    the global generator is put back after, so a trainer may call it without changing its random stream."""
     obs_dim, act_dim, hidden = shape
     with torch.random.fork_rng(devices=[]):
         actor = Actor(obs_dim, act_dim, hidden, init_log_std=0.0)
     actor.load_state_dict(actor_state)
     norm = RunningNormalizer(obs_dim)
     norm.load_state_dict(norm_state)
-    return evaluate(actor, norm)
+    return actor, norm
 
 
 def _worker_main() -> None:
@@ -122,7 +124,7 @@ def _worker_main() -> None:
         except EOFError:
             return
         try:
-            answer = (True, _run_in_worker(evaluate, *job))
+            answer = (True, evaluate(*build_policy(*job)))
         except Exception as exc:  # noqa: BLE001  (the trainer raises it, with the worker's message)
             answer = (False, f"{type(exc).__name__}: {exc}")
         pickle.dump(answer, out)
@@ -199,6 +201,7 @@ class BackgroundTest:
             self._proc.stdin.close()
         if self._reader is not None:
             self._reader.join()
+        self._proc = self._reader = None  # a later submit starts a new worker
 
 
 def as_selection_test(evaluate: Evaluator | SelectionTest | None) -> SelectionTest | None:

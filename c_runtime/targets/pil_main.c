@@ -14,7 +14,8 @@
  *   PIL_REAL    float or double (the generated precision)
  * With PIL_RTA defined, the firmware serves the run-time assurance layer instead (`rpod codegen --rta`):
  *   PIL_RTA_HEADER "rpod_policy_rta.h"; PIL_RTA_PREFIX rpod_policy (its _rta_state, _rta_info, _rta_init and
- *   _rta_step). It keeps one RTA state per run (at most PIL_RTA_MAX_RUNS), as a flight computer keeps one.
+ *   _rta_step); PIL_RTA_MAX_RUNS. It keeps one RTA state per run (at most PIL_RTA_MAX_RUNS), as a flight
+ *   computer keeps one.
  *
  * Protocol, little-endian, no padding:
  *   target -> host at boot:  "PIL1" u8 n_in u8 n_out u8 sizeof(PIL_REAL) u8 0
@@ -49,7 +50,7 @@
 #define PIL_RTA_INIT PIL_CAT(PIL_RTA_PREFIX, _rta_init)
 #define PIL_RTA_STEP PIL_CAT(PIL_RTA_PREFIX, _rta_step)
 #ifndef PIL_RTA_MAX_RUNS
-#define PIL_RTA_MAX_RUNS 1024u
+#error "PIL_RTA_MAX_RUNS (RTA states kept, one per run) is required with PIL_RTA (sil/pil_target.py sets it)"
 #endif
 #endif
 
