@@ -613,11 +613,14 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
         return 0
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # from rpod.train.ppo: TrainingStopped, with its signal
+        import signal
+
+        signum = int(getattr(exc, "signum", signal.SIGINT))
         hint = (f"; continue with `rpod train --config {args.config} --out {args.out} --resume`"
                 if args.command == "train" else "")
-        print(f"rpod {args.command}: interrupted{hint}", file=sys.stderr)
-        return 130
+        print(f"rpod {args.command}: interrupted ({signal.Signals(signum).name}){hint}", file=sys.stderr)
+        return 128 + signum
     if args.json:
         from rpod.fileio import write_json
 

@@ -77,25 +77,42 @@ def test_total_steps_below_one_batch_is_refused_before_anything_is_written(tmp_p
     assert not out.exists()
 
 
-def test_resume_keeps_the_runs_target_and_seed_and_says_when_there_is_nothing_to_do(tmp_path, tiny_config):
-    out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "rpod", "train", "--config", str(tiny_config), "--out", str(out),
+def _stopped_run(out, config, sig):
+    """`rpod train` (two 512-step batches) sent `sig` as soon as its first checkpoint exists (the trainer
+    may still be importing tensorboard, where a KeyboardInterrupt could be swallowed): (exit code, stderr)."""
+    cmd = [sys.executable, "-m", "rpod", "train", "--config", str(config), "--out", str(out),
            "--total-steps", "1200", "--seed", "4", "--quiet"]
     # SIGINT at its default in the child: a harness started in the background (`cmd &`) ignores it, and a
-    # process that starts with SIGINT ignored keeps ignoring it (Python then installs no KeyboardInterrupt)
+    # process started with SIGINT ignored keeps ignoring it
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not (out / "checkpoint.pt").exists():  # written at once, before the first update
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130 and "--resume" in err, err
+    return proc.returncode, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_train_with_a_checkpoint_and_the_resume_hint(tmp_path, tiny_config, sig):
+    out = tmp_path / "run"
+    code, err = _stopped_run(out, tiny_config, sig)
+    assert code == 128 + sig, err
+    assert err.strip().splitlines()[-1] == (f"rpod train: interrupted ({signal.Signals(sig).name}); continue with "
+                                            f"`rpod train --config {tiny_config} --out {out} --resume`"), err
     import torch
 
     ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["meta"]["env_steps"] < 1024 and ck["meta"]["seed"] == 4 and ck["train_state"]["target_steps"] == 1200
+
+
+def test_resume_keeps_the_runs_target_and_seed_and_says_when_there_is_nothing_to_do(tmp_path, tiny_config):
+    out = tmp_path / "run"
+    code, err = _stopped_run(out, tiny_config, signal.SIGINT)
+    assert code == 130, err
+    import torch
 
     one_line_error(rpod("train", "--config", tiny_config, "--out", out, "--resume", "--seed", 5, "--quiet"),
                    "train", "has seed 4, not 5")

@@ -1,12 +1,15 @@
 """PPO: it learns a small control task, resumes exactly, and its pieces match hand computations."""
 
+import os
+import signal
+
 import numpy as np
 import pytest
 import torch
 
 from rpod.train.config import train_config_from_table
 from rpod.train.normalizer import RunningNormalizer
-from rpod.train.ppo import PPOTrainer, gae, gaussian_kl
+from rpod.train.ppo import PPOTrainer, TrainingStopped, gae, gaussian_kl
 from toy_env import DoubleIntegratorEnv, evaluate_return
 
 TOY = dict(num_envs=64, rollout_steps=32, epochs=4, minibatches=4, policy_hidden=[32, 32], value_hidden=[32, 32],
@@ -126,8 +129,8 @@ class LateTest:
     at the next submit (or when waited for), computed at submit time from the policy as it was then.
     With `crash_at`, the n-th submit raises (the training process dies there)."""
 
-    def __init__(self, crash_at=None):
-        self.sent, self.crash_at, self.unanswered = 0, crash_at, []
+    def __init__(self, crash_at=None, signal_at=None):
+        self.sent, self.crash_at, self.signal_at, self.unanswered = 0, crash_at, signal_at, []
 
     def submit(self, actor, norm):
         from concurrent.futures import Future
@@ -141,6 +144,8 @@ class LateTest:
         self.sent += 1
         if self.sent == self.crash_at:
             raise KeyboardInterrupt
+        if self.sent == self.signal_at:  # as `kill` from outside, mid-update
+            os.kill(os.getpid(), signal.SIGTERM)
         for f in self.unanswered:
             if not f.done():
                 f.set_result(f.value)
@@ -149,7 +154,7 @@ class LateTest:
         self.unanswered.append(f)
         return f
 
-    def close(self):
+    def close(self, wait=True):
         pass
 
 
@@ -182,6 +187,33 @@ def test_late_selection_results_select_what_an_inline_test_selects_and_resume(tm
     resumed.train(total_steps=6 * batch, progress=False, tensorboard=False)
     assert resumed.best == inline.best
     assert _strip_timing(resumed.history) == _strip_timing(inline.history)
+
+
+def test_a_signal_stops_training_at_the_update_boundary_and_the_run_resumes_exactly(tmp_path):
+    """SIGTERM (or SIGINT) during update 3: the update finishes, the checkpoint is written there (not at the
+    next checkpoint_every) with update 3's unanswered test in it, TrainingStopped carries the signal, the
+    handlers are put back; the resumed run is the uninterrupted one."""
+    torch.set_num_threads(1)
+    batch = 64 * 32
+    inline = toy_trainer(tmp_path / "inline", seed=5,
+                         evaluate=lambda actor, norm: {"docks": 0, "score": evaluate_return(actor, norm, n=16)})
+    inline.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    before = signal.getsignal(signal.SIGTERM)
+    stopped = toy_trainer(tmp_path / "stopped", seed=5, evaluate=LateTest(signal_at=3))
+    with pytest.raises(TrainingStopped) as info:
+        stopped.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    assert info.value.signum == signal.SIGTERM and signal.getsignal(signal.SIGTERM) is before
+    stored = torch.load(tmp_path / "stopped" / "checkpoint.pt", weights_only=False)
+    assert stored["meta"]["updates"] == 3 and stored["meta"]["env_steps"] == 3 * batch
+    assert [p["update"] for p in stored["train_state"]["pending_tests"]] == [3]
+    resumed = toy_trainer(tmp_path / "resumed", seed=5, evaluate=LateTest())
+    resumed.load_checkpoint(tmp_path / "stopped" / "checkpoint.pt")
+    resumed.run_dir = tmp_path / "stopped"
+    resumed.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    assert resumed.best == inline.best
+    assert _strip_timing(resumed.history) == _strip_timing(inline.history)
+    for k, v in inline.actor.state_dict().items():
+        torch.testing.assert_close(resumed.actor.state_dict()[k], v, rtol=0, atol=0)
 
 
 def test_background_edge_test_equals_the_inline_one(sc):

@@ -27,9 +27,12 @@ The paper's choices, and where rpod departs from them (each a [train] key):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import signal
 import subprocess
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +55,45 @@ from rpod.train.selection import (BackgroundTest, Evaluator, SelectionTest, as_s
 from rpod.train.vec_env import StepResult, TorchVecEnv
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+
+
+class TrainingStopped(KeyboardInterrupt):
+    """Training stopped by SIGINT or SIGTERM at an update boundary, its checkpoint written: the run resumes
+    from there. `signum` is the signal (the CLI exits with 128 + signum)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _stop_requests():
+    """A list that receives the number of the first SIGINT/SIGTERM while the block runs, instead of a
+    KeyboardInterrupt raised wherever the signal lands (inside an import it may even be swallowed: the
+    signal is then lost). The first signal puts the previous handlers back, so a second one acts at once.
+    Outside the main thread (no signal handlers there) the list stays empty."""
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    # a signal the process was started ignoring (SIGINT under `cmd &`) stays ignored
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)
+              if signal.getsignal(s) is not signal.SIG_IGN}
+
+    def restore() -> None:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+    def handler(signum: int, frame: object) -> None:
+        got.append(signum)
+        restore()
+
+    for s in before:
+        signal.signal(s, handler)
+    try:
+        yield got
+    finally:
+        restore()
 
 
 def _git_commit() -> str:
@@ -381,6 +423,13 @@ class PPOTrainer:
 
     # ---------------------------------------------------------------- main loop
     def train(self, total_steps: int, progress: bool = True, tensorboard: bool = True) -> dict:
+        """Train to `total_steps` env steps. SIGINT or SIGTERM stops it at the end of the update under way
+        (or before the first): the checkpoint is written, the outstanding selection tests go into it, and
+        TrainingStopped is raised."""
+        with _stop_requests() as stop:
+            return self._train(total_steps, progress, tensorboard, stop)
+
+    def _train(self, total_steps: int, progress: bool, tensorboard: bool, stop: list[int]) -> dict:
         cfg = self.cfg
         self.target_steps = int(total_steps)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -406,7 +455,7 @@ class PPOTrainer:
             p.result = tester.submit(*self._policy_of(p))
         last_edge: dict = {}
         try:
-            while self.env_steps + cfg.batch_size <= total_steps:
+            while not stop and self.env_steps + cfg.batch_size <= total_steps:
                 t0 = time.perf_counter()
                 ro, ep = self.collect()
                 t_roll = time.perf_counter() - t0
@@ -452,16 +501,19 @@ class PPOTrainer:
                 if self.updates % cfg.checkpoint_every == 0:
                     self.save_checkpoint()
                     self.write_history()
-            self._take_tests(writer, wait=True)  # a resumed run with nothing left to train
+            if not stop:
+                self._take_tests(writer, wait=True)  # a resumed run with nothing left to train
         finally:
             if tester is not None:
-                tester.close()
+                tester.close(wait=not stop)  # stopped: the unanswered tests stay pending, in the checkpoint
         if bar is not None:
             bar.close()
         if writer is not None:
             writer.close()
         self.save_checkpoint()
         self.write_history()
+        if stop:
+            raise TrainingStopped(stop[0])
         return {"env_steps": self.env_steps, "updates": self.updates, "wall_time_s": self.wall_time,
                 "best": self.best, "run_dir": str(self.run_dir)}
 

@@ -9,7 +9,9 @@ in update order, so the selected policy is the one an in-process test (`InlineTe
 from __future__ import annotations
 
 import collections
+import contextlib
 import pickle
+import signal
 import subprocess
 import sys
 import threading
@@ -77,7 +79,7 @@ class SelectionTest(Protocol):
     """Where the trainer sends a policy to be tested: `submit` returns the test's result as a future."""
 
     def submit(self, actor: Actor, obs_norm: RunningNormalizer) -> Future: ...
-    def close(self) -> None: ...
+    def close(self, wait: bool = True) -> None: ...
 
 
 class InlineTest:
@@ -91,7 +93,7 @@ class InlineTest:
         done.set_result(self.evaluate(actor, obs_norm))
         return done
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
         pass
 
 
@@ -112,6 +114,9 @@ def _worker_main() -> None:
     """`python -m rpod.train.selection`: the worker of BackgroundTest. Reads pickled messages on stdin (first
     the scenario table, its path and the thread count, then one job per test) and answers each job on
     stdout with (True, result) or (False, the error); ends at end of input."""
+    # a terminal's Ctrl-C reaches the whole process group: the trainer stops at an update boundary and ends
+    # the worker itself, so the worker does not die first and fail the tests the trainer is taking
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     inp, out = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # stdout carries the answers: nothing else may print there
     table, path, threads = pickle.load(inp)
@@ -193,12 +198,16 @@ class BackgroundTest:
             raise SelectionTestError(f"the selection-test worker is not running: {exc}") from exc
         return answer
 
-    def close(self) -> None:
-        """End the worker: after the tests already sent are answered (none are dropped)."""
+    def close(self, wait: bool = True) -> None:
+        """End the worker: after the tests already sent are answered (none are dropped), or with
+        `wait=False` at once (the unanswered ones then fail with SelectionTestError)."""
         if self._proc is None:
             return
+        if not wait:
+            self._proc.terminate()
         if self._proc.stdin is not None and not self._proc.stdin.closed:
-            self._proc.stdin.close()
+            with contextlib.suppress(OSError):  # a terminated worker's pipe may be broken
+                self._proc.stdin.close()
         if self._reader is not None:
             self._reader.join()
         self._proc = self._reader = None  # a later submit starts a new worker
