@@ -28,14 +28,22 @@ def nominal_state(sc: Scenario) -> np.ndarray:
     return _assemble(sc, sc.nominal_r, sc.nominal_v, sc.nominal_euler_deg, sc.nominal_omega_deg_s)
 
 
-def sample_range(sc: Scenario, name: str, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n states drawn uniformly from the named range ('test' or 'train')."""
+def sample_range(sc: Scenario, name: str, n: int, rng: np.random.Generator, scale: float = 1.0,
+                 outer_fraction: float = 0.0) -> np.ndarray:
+    """n states drawn uniformly from the named range ('test' or 'train'), its half-widths times `scale`.
+    With `outer_fraction` > 0 (training only), that fraction of the states draws every component from the
+    outer half of its interval (|offset| in [half/2, half]): more of the corners, where the policy fails."""
     if name not in sc.ranges:
         raise InputError(f"unknown range '{name}' (have: {', '.join(sc.ranges)})")
     h = sc.ranges[name]
+    outer = rng.uniform(size=n) < outer_fraction if outer_fraction > 0.0 else None
 
     def u(center: np.ndarray, half: float) -> np.ndarray:
-        return center + rng.uniform(-half, half, size=(n, 3))
+        half = half * scale
+        off = rng.uniform(-half, half, size=(n, 3))
+        if outer is not None:  # fold [-half, half] onto the outer half, keeping the sign
+            off[outer] = np.sign(off[outer]) * (0.5 * half + 0.5 * np.abs(off[outer]))
+        return center + off
 
     return _assemble(sc, u(sc.nominal_r, h.r_m), u(sc.nominal_v, h.v_m_s),
                      u(sc.nominal_euler_deg, h.euler_deg), u(sc.nominal_omega_deg_s, h.omega_deg_s))

@@ -159,3 +159,30 @@ def test_collision_box(sc):
     x[0] += 0.5
     x[1] = 3.6  # beside the 7 m box
     assert not collided(x, sc)
+
+
+def test_training_draws_widen_and_favour_the_corners_only_when_asked(sc):
+    """rpod.initial.sample_range: scale 1 and no outer fraction draw exactly the range (the shipped recipe's
+    stream); a scale widens every half-width; outer_fraction = 1 puts every component in the outer half."""
+    import numpy as np
+
+    from rpod.initial import sample_range
+
+    h = sc.ranges["train"]
+    base = sample_range(sc, "train", 4000, np.random.default_rng(3))
+    np.testing.assert_array_equal(sample_range(sc, "train", 4000, np.random.default_rng(3), 1.0, 0.0), base)
+
+    def offsets(x):  # position, velocity (m, m/s) and body-rate (deg/s) offsets over their half-widths
+        return np.concatenate([(x[:, 0:3] - sc.nominal_r) / h.r_m, (x[:, 3:6] - sc.nominal_v) / h.v_m_s,
+                               (np.degrees(x[:, 10:13]) - sc.nominal_omega_deg_s) / h.omega_deg_s], 1)
+
+    o = np.abs(offsets(base))
+    assert o.max() <= 1.0 and o.min() < 0.01
+    wide = np.abs(offsets(sample_range(sc, "train", 4000, np.random.default_rng(3), 1.2)))
+    assert wide.max() <= 1.2 and wide.max() > 1.19 and (wide > 1.0).mean() > 0.1
+    outer = np.abs(offsets(sample_range(sc, "train", 4000, np.random.default_rng(3), 1.0, 1.0)))
+    assert outer.min() >= 0.5 and outer.max() <= 1.0
+    mixed = offsets(sample_range(sc, "train", 4000, np.random.default_rng(3), 1.0, 0.25))
+    all_outer = (np.abs(mixed) >= 0.5).all(1).mean()  # 0.25 + 0.75 * 0.5^9 of the rows
+    assert 0.22 < all_outer < 0.28, all_outer
+    assert abs((mixed > 0).mean() - 0.5) < 0.02  # the signs stay balanced

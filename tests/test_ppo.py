@@ -301,3 +301,13 @@ def test_training_does_not_read_the_baseline_or_rta_tables(tmp_path):
     for k, v in runs[0].actor.state_dict().items():
         torch.testing.assert_close(runs[1].actor.state_dict()[k], v, rtol=0, atol=0)
     assert runs[0].best == runs[1].best
+
+
+@pytest.mark.parametrize("key, value, problem", [("range_scale", 0.9, "at least 1"),
+                                                 ("outer_fraction", 1.5, "in [0, 1]"),
+                                                 ("outer_fraction", -0.1, "in [0, 1]")])
+def test_training_range_options_are_checked(key, value, problem):
+    from rpod.config import ConfigError
+
+    with pytest.raises(ConfigError, match=rf"'train.{key}' must be .*{problem.replace('[', '.').replace(']', '.')}"):
+        train_config_from_table({key: value})

@@ -38,6 +38,8 @@ class TrainConfig:
     edge_test_every: int = 1        # updates between deterministic 128-edge-case tests (paper: 1)
     edge_test_background: bool = True  # run the test in a second process, beside the training (same selection)
     constraint_ramp_updates: int = 1  # path-constraint penalties scaled by min(1, (update + 1) / this) (ours)
+    range_scale: float = 1.0        # training episodes start in the training range widened by this (ours)
+    outer_fraction: float = 0.0     # of them, this fraction starts in the outer half of every interval (ours)
     checkpoint_every: int = 5       # updates between checkpoints
     threads: int = 2
     extra: dict = field(default_factory=dict, compare=False)
@@ -83,4 +85,8 @@ def train_config_from_table(table: dict, **overrides: object) -> TrainConfig:
         raise ConfigError("train.num_envs * train.rollout_steps must be divisible by train.minibatches")
     if not 0 < cfg.gae_lambda <= 1:
         raise ConfigError("'train.gae_lambda' must be in (0, 1]")
+    if not cfg.range_scale >= 1.0:
+        raise ConfigError(f"'train.range_scale' must be at least 1 (the training range itself), got {cfg.range_scale}")
+    if not 0.0 <= cfg.outer_fraction <= 1.0:
+        raise ConfigError(f"'train.outer_fraction' must be in [0, 1], got {cfg.outer_fraction}")
     return cfg

@@ -521,7 +521,8 @@ class PPOTrainer:
 def docking_trainer(scenario: Scenario, cfg: TrainConfig, run_dir: str | Path, seed: int = 0) -> PPOTrainer:
     """PPO on the vectorised docking env from the training range, with the edge-case selection test (in a
     second process when `cfg.edge_test_background`: it then costs the training loop nothing)."""
-    env = TorchVecEnv(scenario, cfg.num_envs, seed=seed, range_name="train")
+    env = TorchVecEnv(scenario, cfg.num_envs, seed=seed, range_name="train", range_scale=cfg.range_scale,
+                      outer_fraction=cfg.outer_fraction)
     test = BackgroundTest(scenario, cfg.threads) if cfg.edge_test_background else edge_case_evaluator(scenario)
     return PPOTrainer(env, cfg, run_dir, (scenario.gamma1, scenario.gamma2), seed=seed,
                       evaluate=test, scenario=scenario, action_limit=scenario.action_limit)

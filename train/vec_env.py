@@ -35,11 +35,12 @@ class StepResult:
 
 class TorchVecEnv:
     def __init__(self, scenario: Scenario, num_envs: int, seed: int, range_name: str = "train",
-                 episode_steps: int | None = None) -> None:
+                 episode_steps: int | None = None, range_scale: float = 1.0, outer_fraction: float = 0.0) -> None:
         self.sc = scenario
         self.n = num_envs
         self.obs_dim, self.act_dim = 13, 6
         self.range_name = range_name
+        self.range_scale, self.outer_fraction = range_scale, outer_fraction  # rpod.initial.sample_range
         self.max_steps = scenario.train_steps if episode_steps is None else episode_steps
         self.rng = np.random.default_rng(seed)
         self.limit = torch.tensor(scenario.action_limit, dtype=torch.float64)
@@ -50,7 +51,8 @@ class TorchVecEnv:
         self.constraint_scale = 1.0
 
     def _sample(self, n: int) -> torch.Tensor:
-        return torch.from_numpy(sample_range(self.sc, self.range_name, n, self.rng))
+        return torch.from_numpy(sample_range(self.sc, self.range_name, n, self.rng, self.range_scale,
+                                             self.outer_fraction))
 
     def reset_all(self) -> torch.Tensor:
         """Fresh episodes everywhere. Their clocks start staggered over the episode length so that
