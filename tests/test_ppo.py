@@ -158,14 +158,35 @@ class LateTest:
         pass
 
 
+TOY_BATCH = 64 * 32
+
+
+def _inline_toy_run(tmp_path):
+    """Six updates with the selection test in the training process: the reference run."""
+    inline = toy_trainer(tmp_path / "inline", seed=5,
+                         evaluate=lambda actor, norm: {"docks": 0, "score": evaluate_return(actor, norm, n=16)})
+    inline.train(total_steps=6 * TOY_BATCH, progress=False, tensorboard=False)
+    return inline
+
+
+def _resume_toy_run(tmp_path, run_dir, inline):
+    """Resume the run in `run_dir` to six updates (late selection answers): it selects and logs what the
+    uninterrupted reference run did."""
+    resumed = toy_trainer(tmp_path / "resumed", seed=5, evaluate=LateTest())
+    resumed.load_checkpoint(run_dir / "checkpoint.pt")
+    resumed.run_dir = run_dir
+    resumed.train(total_steps=6 * TOY_BATCH, progress=False, tensorboard=False)
+    assert resumed.best == inline.best
+    assert _strip_timing(resumed.history) == _strip_timing(inline.history)
+    return resumed
+
+
 def test_late_selection_results_select_what_an_inline_test_selects_and_resume(tmp_path):
     """Results taken in update order whenever they arrive: the same best policy and history as the test in
     the training process; a checkpoint written while a test was out re-sends it on resume."""
     torch.set_num_threads(1)
     batch = 64 * 32
-    inline = toy_trainer(tmp_path / "inline", seed=5,
-                         evaluate=lambda actor, norm: {"docks": 0, "score": evaluate_return(actor, norm, n=16)})
-    inline.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    inline = _inline_toy_run(tmp_path)
     late = toy_trainer(tmp_path / "late", seed=5, evaluate=LateTest())
     late.train(total_steps=6 * batch, progress=False, tensorboard=False)
     assert late.best == inline.best and _strip_timing(late.history) == _strip_timing(inline.history)
@@ -181,12 +202,7 @@ def test_late_selection_results_select_what_an_inline_test_selects_and_resume(tm
     stored = torch.load(tmp_path / "crashed" / "checkpoint.pt", weights_only=False)
     assert stored["meta"]["updates"] == 2  # checkpoint_every=2, written while the test of update 2 was out
     assert [p["update"] for p in stored["train_state"]["pending_tests"]] == [2]
-    resumed = toy_trainer(tmp_path / "resumed", seed=5, evaluate=LateTest())
-    resumed.load_checkpoint(tmp_path / "crashed" / "checkpoint.pt")
-    resumed.run_dir = tmp_path / "crashed"
-    resumed.train(total_steps=6 * batch, progress=False, tensorboard=False)
-    assert resumed.best == inline.best
-    assert _strip_timing(resumed.history) == _strip_timing(inline.history)
+    _resume_toy_run(tmp_path, tmp_path / "crashed", inline)
 
 
 def test_a_signal_stops_training_at_the_update_boundary_and_the_run_resumes_exactly(tmp_path):
@@ -195,9 +211,7 @@ def test_a_signal_stops_training_at_the_update_boundary_and_the_run_resumes_exac
     handlers are put back; the resumed run is the uninterrupted one."""
     torch.set_num_threads(1)
     batch = 64 * 32
-    inline = toy_trainer(tmp_path / "inline", seed=5,
-                         evaluate=lambda actor, norm: {"docks": 0, "score": evaluate_return(actor, norm, n=16)})
-    inline.train(total_steps=6 * batch, progress=False, tensorboard=False)
+    inline = _inline_toy_run(tmp_path)
     before = signal.getsignal(signal.SIGTERM)
     stopped = toy_trainer(tmp_path / "stopped", seed=5, evaluate=LateTest(signal_at=3))
     with pytest.raises(TrainingStopped) as info:
@@ -206,12 +220,7 @@ def test_a_signal_stops_training_at_the_update_boundary_and_the_run_resumes_exac
     stored = torch.load(tmp_path / "stopped" / "checkpoint.pt", weights_only=False)
     assert stored["meta"]["updates"] == 3 and stored["meta"]["env_steps"] == 3 * batch
     assert [p["update"] for p in stored["train_state"]["pending_tests"]] == [3]
-    resumed = toy_trainer(tmp_path / "resumed", seed=5, evaluate=LateTest())
-    resumed.load_checkpoint(tmp_path / "stopped" / "checkpoint.pt")
-    resumed.run_dir = tmp_path / "stopped"
-    resumed.train(total_steps=6 * batch, progress=False, tensorboard=False)
-    assert resumed.best == inline.best
-    assert _strip_timing(resumed.history) == _strip_timing(inline.history)
+    resumed = _resume_toy_run(tmp_path, tmp_path / "stopped", inline)
     for k, v in inline.actor.state_dict().items():
         torch.testing.assert_close(resumed.actor.state_dict()[k], v, rtol=0, atol=0)
 
