@@ -225,6 +225,28 @@ def test_a_signal_stops_training_at_the_update_boundary_and_the_run_resumes_exac
         torch.testing.assert_close(resumed.actor.state_dict()[k], v, rtol=0, atol=0)
 
 
+def test_a_signal_during_the_last_update_lets_the_run_finish(tmp_path):
+    """A resume could not take the last update's test (no batch left to train): the run finishes instead,
+    with every test taken, as the uninterrupted run."""
+    torch.set_num_threads(1)
+    inline = _inline_toy_run(tmp_path)
+    late = toy_trainer(tmp_path / "late", seed=5, evaluate=LateTest(signal_at=6))
+    late.train(total_steps=6 * TOY_BATCH, progress=False, tensorboard=False)
+    assert late.best == inline.best and _strip_timing(late.history) == _strip_timing(inline.history)
+    stored = torch.load(tmp_path / "late" / "checkpoint.pt", weights_only=False)
+    assert stored["meta"]["updates"] == 6 and stored["train_state"]["pending_tests"] == []
+
+
+def test_the_docking_trainer_draws_from_the_widened_range(tmp_path, sc):
+    from rpod.train.ppo import docking_trainer
+
+    cfg = train_config_from_table(sc.train, num_envs=2000, range_scale=1.3)
+    env = docking_trainer(sc, cfg, tmp_path, seed=0).env
+    h = sc.ranges["train"]
+    off = np.abs(env.x[:, 0:3].numpy() - sc.nominal_r) / h.r_m
+    assert off.max() > 1.2 and off.max() <= 1.3
+
+
 def test_background_edge_test_equals_the_inline_one(sc):
     """The docking selection test in its worker process answers exactly what it answers in-process."""
     from rpod.paths import REPO_ROOT

@@ -425,7 +425,8 @@ class PPOTrainer:
     def train(self, total_steps: int, progress: bool = True, tensorboard: bool = True) -> dict:
         """Train to `total_steps` env steps. SIGINT or SIGTERM stops it at the end of the update under way
         (or before the first): the checkpoint is written, the outstanding selection tests go into it, and
-        TrainingStopped is raised."""
+        TrainingStopped is raised. During the last update it stops nothing: the run finishes as usual (a
+        resume would have no batch left to train, so its pending tests would never be taken)."""
         with _stop_requests() as stop:
             return self._train(total_steps, progress, tensorboard, stop)
 
@@ -454,6 +455,7 @@ class PPOTrainer:
         for p in self.pending:  # a resumed run: the tests its checkpoint had not seen come back
             p.result = tester.submit(*self._policy_of(p))
         last_edge: dict = {}
+        stopped = False
         try:
             while not stop and self.env_steps + cfg.batch_size <= total_steps:
                 t0 = time.perf_counter()
@@ -501,18 +503,20 @@ class PPOTrainer:
                 if self.updates % cfg.checkpoint_every == 0:
                     self.save_checkpoint()
                     self.write_history()
-            if not stop:
-                self._take_tests(writer, wait=True)  # a resumed run with nothing left to train
+            # a signal during the last update stops nothing: the run is done, its last tests are taken
+            stopped = bool(stop) and self.env_steps + cfg.batch_size <= total_steps
+            if not stopped:
+                self._take_tests(writer, wait=True)  # also a resumed run with nothing left to train
         finally:
             if tester is not None:
-                tester.close(wait=not stop)  # stopped: the unanswered tests stay pending, in the checkpoint
+                tester.close(wait=not stopped)  # stopped: the unanswered tests stay pending, in the checkpoint
         if bar is not None:
             bar.close()
         if writer is not None:
             writer.close()
         self.save_checkpoint()
         self.write_history()
-        if stop:
+        if stopped:
             raise TrainingStopped(stop[0])
         return {"env_steps": self.env_steps, "updates": self.updates, "wall_time_s": self.wall_time,
                 "best": self.best, "run_dir": str(self.run_dir)}
