@@ -535,8 +535,9 @@ def _add_ship_command(sub: Any) -> None:
 
 def _add_mc_command(sub: Any) -> None:
     p = sub.add_parser("mc", help="closed-loop Monte Carlo of a controller")
-    p.add_argument("--controller", choices=("baseline", "torch", "onnx", "c"), default="baseline",
-                   help="baseline: the baseline controller (rpod.control.baseline); torch: a policy file (--policy); "
+    p.add_argument("--controller", choices=("baseline", "guidance", "torch", "onnx", "c"), default="baseline",
+                   help="baseline: the baseline controller (rpod.control.baseline); guidance: the fuel-aware "
+                        "guidance law, the imitation expert (rpod.control.guidance); torch: a policy file (--policy); "
                         "onnx: an "
                         "ONNX model (--onnx); c: a generated C directory (--c-dir) (default: %(default)s)")
     p.add_argument("--policy", help="policy file for --controller torch (default: the shipped models/apollo/policy.pt)")

@@ -175,7 +175,7 @@ def check_scenario(model_hash: str | None, scenario: Any, what: str, allow: bool
 def make_controller(kind: str, scenario: Any, policy: str | os.PathLike | None = None,
                     onnx: str | os.PathLike | None = None, c_dir: str | os.PathLike | None = None,
                     allow_scenario_mismatch: bool = False, allow_modified_c: bool = False) -> Callable:
-    """The controller named `kind` ("baseline", "torch", "onnx" or "c"): states (n, 13) -> [F, L] (n, 6) in
+    """The controller named `kind` ("baseline", "guidance", "torch", "onnx" or "c"): states (n, 13) -> [F, L] (n, 6) in
     N and N*m. torch flies `policy` (default: the shipped one), onnx needs `onnx`, c `c_dir`; each is refused
     when made for another scenario than `scenario` (check_scenario) unless allow_scenario_mismatch. The
     controller's `scenario_check` attribute holds check_scenario's record."""
@@ -183,6 +183,10 @@ def make_controller(kind: str, scenario: Any, policy: str | os.PathLike | None =
         from rpod.control.baseline import BaselineController
 
         return BaselineController(scenario)
+    if kind == "guidance":
+        from rpod.control.guidance import GuidanceController
+
+        return GuidanceController(scenario)
     # the adapters share no base class: the records below are attached to whichever one is built
     ctrl: Any
     if kind == "torch":

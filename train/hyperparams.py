@@ -11,6 +11,9 @@ from dataclasses import asdict, dataclass
 from rpod.scenario.reader import InvalidValue, key, read_table
 
 
+IMITATION_EXPERTS = ("guidance", "baseline")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     total_steps: int = key(10_000_000, gt=0)    # env steps (paper: 600k episodes ~ 80 M steps)
@@ -48,6 +51,16 @@ class TrainConfig:
     lagrange_target_rate: float = key(1e-3, gt=0)  # violation rate (per transition) the multipliers aim at
     range_scale: float = key(1.0)               # training episodes start in the training range widened by this (ours)
     outer_fraction: float = key(0.0, ge=0, le=1)  # this fraction of them starts in the outer half of each interval
+    # warm start by imitation (rpod.train.imitation): DAgger of an expert controller before PPO (0: none)
+    imitation_iterations: int = key(0, ge=0)    # DAgger iterations after the expert's own rollout
+    imitation_expert: str = key("guidance")     # "guidance" (rpod.control.guidance) or "baseline"
+    imitation_envs: int = key(1024, gt=0)       # episodes per rollout
+    imitation_steps_per_fit: int = key(1500, gt=0)  # minibatch steps of the fit after each rollout
+    imitation_batch: int = key(2048, gt=0)
+    imitation_lr: float = key(1e-3, gt=0)       # Adam, cosine-annealed to 1/100 over the warm start
+    imitation_beta: float = key(0.5, ge=0, le=1)  # the expert's share of the first mixed rollout, halved per iteration
+    imitation_range_scale: float = key(1.2)     # the warm start's initial states: the training range widened by this
+    critic_warmup_updates: int = key(0, ge=0)   # PPO updates after the warm start that train only the critic
     checkpoint_every: int = key(5, gt=0)        # updates between checkpoints
     threads: int = key(2, gt=0)
     extra: dict = key(default_factory=dict, compare=False, read=False)
@@ -58,6 +71,11 @@ class TrainConfig:
                                               f"({self.num_envs} * {self.rollout_steps})")
         if not self.range_scale >= 1.0:
             raise InvalidValue("range_scale", f"must be at least 1 (the training range itself), got {self.range_scale}")
+        if self.imitation_expert not in IMITATION_EXPERTS:
+            raise InvalidValue("imitation_expert", f"must be one of {', '.join(IMITATION_EXPERTS)}, "
+                                                   f"got {self.imitation_expert!r}")
+        if not self.imitation_range_scale >= 1.0:
+            raise InvalidValue("imitation_range_scale", f"must be at least 1, got {self.imitation_range_scale}")
         if self.lagrange_init > self.lagrange_max:
             raise InvalidValue("lagrange_init", f"must be at most train.lagrange_max ({self.lagrange_max}), "
                                                 f"got {self.lagrange_init}")

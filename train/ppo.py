@@ -312,7 +312,8 @@ class PPOTrainer:
         B = z.shape[0]
         mb = B // cfg.minibatches
         stats: dict[str, list[float]] = {"kl": [], "clipfrac": [], "pg_loss": [], "v_loss": [], "entropy": []}
-        actor_steps, actor_frozen = 0, False  # kl_early_stop: the actor stops, the critic trains on
+        warming = self.updates < cfg.critic_warmup_updates  # after a warm start: the critic learns its values first
+        actor_steps, actor_frozen = 0, warming  # kl_early_stop: the actor stops, the critic trains on
         for _ in range(cfg.epochs):
             perm = torch.randperm(B, generator=self.gen)
             for k in range(cfg.minibatches):
@@ -355,7 +356,7 @@ class PPOTrainer:
                 stats["entropy"].append(float(entropy.detach()))
         if cfg.kl_early_stop > 0:
             stats["actor_steps"] = [float(actor_steps)]  # < epochs x minibatches: stopped early
-        if cfg.kl_adapt_per_update:
+        if cfg.kl_adapt_per_update and not warming:
             stats["batch_kl"] = [self._batch_kl(z, mu_old, std_old)]
             self.lr, self.clip = adapt_lr_clip(self.lr, self.clip, stats["batch_kl"][0], cfg)
         self.obs_norm.update(ro.raw_obs)
@@ -404,6 +405,20 @@ class PPOTrainer:
     def _snapshot(self) -> PendingTest:
         actor = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
         return PendingTest(self.updates, self.env_steps, self.wall_time, actor, self.obs_norm.state_dict())
+
+    def warm_start(self, progress: bool) -> None:
+        """DAgger of the configured expert into the actor before the first PPO update (rpod.train.imitation);
+        its record goes to imitation.json in the run folder."""
+        from rpod.train.imitation import ImitationPlan, make_expert, warm_start
+
+        cfg, sc = self.cfg, self.sc
+        assert sc is not None
+        plan = ImitationPlan(cfg.imitation_iterations, cfg.imitation_envs, cfg.imitation_steps_per_fit,
+                             cfg.imitation_batch, cfg.imitation_lr, cfg.imitation_beta, cfg.imitation_range_scale)
+        log = print if progress else None
+        rows = warm_start(self.actor, self.obs_norm, sc, make_expert(sc, cfg.imitation_expert), plan, self.seed, log)
+        write_text_atomic(self.run_dir / "imitation.json", json.dumps({"expert": cfg.imitation_expert,
+                                                                       "iterations": rows}, indent=1))
 
     def save_checkpoint(self) -> None:
         payload = self.policy_payload()
@@ -561,12 +576,20 @@ class PPOTrainer:
         cfg = self.cfg
         self.target_steps = int(total_steps)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        if not (self.run_dir / "checkpoint.pt").exists():
+        fresh = not (self.run_dir / "checkpoint.pt").exists()
+        warm = fresh and cfg.imitation_iterations > 0 and self.sc is not None
+        if fresh:
+            if warm:
+                self.warm_start(progress)
             self.save_checkpoint()  # at once: a run stopped before its first update can still be resumed
             self.write_history()
         writer, bar = self._open_logs(total_steps, progress, tensorboard)
         episodes_total = int(self.history[-1]["episodes"]) if self.history else 0
         tester = self._start_selection_tests()
+        if warm and tester is not None:  # the warm-started policy competes in the selection as update 0
+            snap = self._snapshot()
+            snap.result = tester.submit(self.actor, self.obs_norm)
+            self.pending.append(snap)
         last_edge: dict = {}
         stopped = False
         try:

@@ -20,7 +20,8 @@ import numpy as np
 
 from rpod.common.paths import DEFAULT_CONFIG
 from rpod.scenario.reader import ConfigError, read_only, read_table
-from rpod.scenario.tables import BaselineTable, ConstraintsTable, Dispersions, Range, ScenarioFile, TargetTable
+from rpod.scenario.tables import (BaselineTable, ConstraintsTable, Dispersions, GuidanceTable, Range, ScenarioFile,
+                                  TargetTable)
 
 __all__ = ["DEFAULT_CONFIG", "ConfigError", "Constraints", "Dispersions", "Penalty", "Range",
            "Scenario", "load_scenario", "scenario_from_table"]
@@ -28,7 +29,7 @@ __all__ = ["DEFAULT_CONFIG", "ConfigError", "Constraints", "Dispersions", "Penal
 # Sections that describe how a controller is made or scored, not the plant it flies: they are not hashed, so
 # a policy file still loads when they change ([constraints] scores runs and shapes the training reward, the
 # way [train] shapes training).
-_NON_SCENARIO_SECTIONS = ("train", "baseline", "constraints", "rta", "dispersions")
+_NON_SCENARIO_SECTIONS = ("train", "baseline", "guidance", "constraints", "rta", "dispersions")
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,7 @@ class Scenario:
     constraints: Constraints | None
     # [baseline] typed; [train] and [rta] kept raw (rpod.train.hyperparams and rpod.control.rta read them)
     baseline: BaselineTable | None = field(repr=False)  # None: the file has no [baseline]
+    guidance: GuidanceTable | None = field(repr=False)  # None: the file has no [guidance]
     train: dict = field(repr=False)
     table: dict = field(repr=False)  # the whole parsed TOML (stored in checkpoints)
     # [dispersions] (None: the file has none)
@@ -241,7 +243,7 @@ def scenario_from_table(table: dict, path: str = "<memory>") -> Scenario:
         lqr_origin_offset=lq.origin_offset_m, lqr_q_pos=lq.q_pos, lqr_q_vel=lq.q_vel, lqr_r_acc=lq.r_acc,
         lqr_design_time_s=lq.design_time_s,
         constraints=_constraints(f.constraints),
-        baseline=f.baseline, train=f.train, table=table,
+        baseline=f.baseline, guidance=f.guidance, train=f.train, table=table,
         dispersions=f.dispersions,
     )
 

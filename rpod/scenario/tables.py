@@ -219,6 +219,16 @@ class BaselineTable:
             raise InvalidValue(given, "is set alone: give both cross_track_q_pos and cross_track_q_vel, or neither")
 
 
+@dataclass(frozen=True)
+class GuidanceTable:
+    """[guidance] (rpod.control.guidance): the fuel-aware guidance law, the imitation expert."""
+
+    closing_speed_m_s: float = key(gt=0)          # along the docking axis, inside the gate's axial window
+    aim_distance_m: float = key(ge=0)             # along-axis CoM distance by which the lateral error is nulled
+    hold_time_constant_s: float = key(gt=0)       # lateral decay from the aim point on
+    velocity_time_constant_s: float = key(gt=0)   # the velocity loop: F = m (v_des - v) / this
+
+
 class _Bounds(TypedDict):
     """The bounds of key() for one kind of key (typed, so that `key(**bounds)` checks against key's signature)."""
 
@@ -287,5 +297,6 @@ class ScenarioFile:
     constraints: ConstraintsTable | None = None   # absent: no path constraints
     dispersions: Dispersions | None = None        # absent: the fault campaign has no dispersions case
     baseline: BaselineTable | None = None
+    guidance: GuidanceTable | None = None
     train: dict = key(default_factory=dict)       # rpod.train.hyperparams.TrainConfig
     rta: dict = key(default_factory=dict)         # RtaTable, read by rpod.control.rta
