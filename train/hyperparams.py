@@ -10,7 +10,6 @@ from dataclasses import asdict, dataclass
 
 from rpod.scenario.reader import InvalidValue, key, read_table
 
-
 IMITATION_EXPERTS = ("guidance", "baseline")
 
 

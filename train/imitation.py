@@ -150,5 +150,6 @@ def make_expert(sc: Scenario, name: str) -> Expert:
     from rpod.control.baseline import BaselineController
     from rpod.control.guidance import GuidanceController
 
-    experts = {"guidance": GuidanceController, "baseline": BaselineController}
-    return experts[name](sc)
+    if name == "baseline":
+        return BaselineController(sc)
+    return GuidanceController(sc)
