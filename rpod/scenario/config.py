@@ -20,8 +20,15 @@ import numpy as np
 
 from rpod.common.paths import DEFAULT_CONFIG
 from rpod.scenario.reader import ConfigError, read_only, read_table
-from rpod.scenario.tables import (BaselineTable, ConstraintsTable, Dispersions, GuidanceTable, Range, ScenarioFile,
-                                  TargetTable)
+from rpod.scenario.tables import (
+    BaselineTable,
+    ConstraintsTable,
+    Dispersions,
+    GuidanceTable,
+    Range,
+    ScenarioFile,
+    TargetTable,
+)
 
 __all__ = ["DEFAULT_CONFIG", "ConfigError", "Constraints", "Dispersions", "Penalty", "Range",
            "Scenario", "load_scenario", "scenario_from_table"]
