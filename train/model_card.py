@@ -151,6 +151,8 @@ def write_model_card(run_dir: str | Path, out_dir: str | Path, config: str = "co
     }
     if population is not None:
         info["population"] = population
+    if (run / "imitation.json").exists():
+        info["imitation"] = json.loads((run / "imitation.json").read_text())
     info["warnings"] = dock_warnings(results)
     with output_dir(out):
         archive_previous(out, bundle.sha256, src)  # only now: nothing moves if the evaluation fails
@@ -189,6 +191,18 @@ def _train_command(config: str, run_dir: str | Path, seed: object, train_cfg: di
     return cmd
 
 
+def _warm_start_lines(info: dict) -> list[str]:
+    """The card's line on the warm start by imitation (rpod.train.imitation), when the run had one."""
+    im = info.get("imitation")
+    if not im or not im.get("iterations"):
+        return []
+    last = im["iterations"][-1]
+    return [f"- Warm start: DAgger of the `{im['expert']}` controller into the actor, {last['iteration']} iterations "
+            f"after the expert's own rollout, {last['samples']:,} labelled states, final mean squared error "
+            f"{last['mse']:.2e} (rms {100 * last['mse'] ** 0.5:.1f} % of the actuator limits), "
+            f"{last['wall_time_s']:.0f} s; then PPO (update 0 is the warm start itself)."]
+
+
 def _ratio(a: float, b: float) -> str:
     return f"{a / b:.2f}" if b else "-"
 
@@ -200,7 +214,8 @@ def render_card(info: dict) -> str:
     lines = [
         f"# Model card: `{Path(info['policy']).name}` — Apollo transposition and docking",
         "",
-        "A PPO docking policy for the paper's Apollo CSM/LM scenario (Oestreich, Linares, Gondhalekar), trained",
+        f"A {'warm-started ' if info.get('imitation') else ''}PPO docking policy for the paper's Apollo CSM/LM "
+        "scenario (Oestreich, Linares, Gondhalekar), trained",
         "with `rpod train` on one 2-core CPU machine. It maps the 13-dim SI state to force and torque in the LM",
         "frame; `rpod export` / `rpod codegen` turn it into ONNX and C99.",
         "",
@@ -215,6 +230,7 @@ def render_card(info: dict) -> str:
            "the same rule on each member's best edge test (edge tests: " +
            ", ".join(f"seed {k}: {v['docks']} docks, {v['collided']} collisions, {v['violated']} violating"
                      for k, v in info['population']['members'].items()) + ")."] if info.get("population") else []),
+        *_warm_start_lines(info),
         f"- Whole run: {_num(info['run_env_steps'], ',')} env steps, {_num(info['run_episodes'], ',')} episodes, "
         f"{_num(info['run_wall_time_s'], '.0f')} s wall time (the paper: {TRAINING['episodes']:,} episodes, "
         f"≈ {TRAINING['env_steps_approx'] / 1e6:.0f} M steps, on a cluster).",
