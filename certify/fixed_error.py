@@ -322,7 +322,7 @@ def _clamped(pair: Z.Pair, bounds, real, codes) -> Z.Pair:
 
 def _dense_pair(M: np.ndarray, c: np.ndarray, L: IntLayer, pair: Z.Pair) -> Z.Pair:
     """One integer dense layer (before its activation): a -> M a + c, e -> (W^ - W) a + W^ e + (b^ - b)
-    + fresh(half an output code: the shift's floor, centred by the bias)."""
+    + fresh(half an output code: the shift's floor, centred by the bias); the error's balls -> W^ balls."""
     n_out, n_in = M.shape
     if L.wq.shape[0] < n_in or L.wq.shape[1] < n_out or np.any(L.wq[n_in:, :n_out]):
         raise CertifyError("int16 certification: a layer's integer weights do not fit the network's shape")
@@ -334,27 +334,46 @@ def _dense_pair(M: np.ndarray, c: np.ndarray, L: IntLayer, pair: Z.Pair) -> Z.Pa
     pair = pair.aligned()
     a = pair.a.linear(M, c)
     e = pair.a.linear((w_int - M.T).T, b_int - c) + pair.e.linear(w_int.T)
+    balls, slack = pair.balls.linear(w_int.T)
+    e = Z.Form(e.c, e.G, e.r + slack)
     B = a.c.shape[0]
-    return Z.Pair(a, e).with_fresh_error(np.broadcast_to(half * (1 + MARGIN_REL), (B, n_out)).copy())
+    return Z.Pair(a, e, balls).with_fresh_error(np.broadcast_to(half * (1 + MARGIN_REL), (B, n_out)).copy())
 
 
 def _tanh_pair(m: IntModel, pair: Z.Pair, bounds) -> Z.Pair:
     """Both through tanh: the real one by its chord linearisation over its interval, the error by the mean
-    value theorem over the hull of the real and integer pre-activations, plus the integer tanh's own
-    error over the codes the integer pre-activation can take."""
+    value theorem over the hull of the real and integer pre-activations, s e = s_mid e + (s - s_mid) e,
+    plus the integer tanh's own error over the codes the integer pre-activation can take (a fresh symbol
+    per value). The spread (s - s_mid) e, |s - s_mid| <= s_rad per value, becomes one ball of radius
+    _spread_norm(affine part) + sum ||diag(s_rad) L_k||_2 (the balls' spectral norms), so that the later
+    layers' signed weight sums still cancel on it."""
     pair = pair.aligned()
     al, ah = pair.a.range()
     l, u = np.maximum(al, bounds[0]), np.minimum(ah, bounds[1])
     l, u = np.minimum(l, u), np.maximum(l, u)
-    E = pair.e.mag()
+    E = pair.err_mag()
     il, ih = pair.int_range()
     il, ih = np.maximum(il, l - E), np.minimum(ih, u + E)
     dl, dh = deriv_range({"fn": "tanh"}, np.minimum(l, il), np.maximum(u, ih))
     s_mid, s_rad = (dl + dh) / 2, (dh - dl) / 2
     e = pair.e.scale(s_mid)
-    rad = (s_rad * E + _tanh_site(m, il, ih)) * (1 + 1e-12) + MARGIN_REL * E
+    balls, slack = pair.balls.scale(s_mid)
+    R = (pair.balls.closure(s_rad) + _spread_norm(pair.e, s_rad)) * (1 + 1e-9)
+    balls = balls.add(R[:, None, None] * np.eye(s_rad.shape[1])[None])
+    rad = _tanh_site(m, il, ih) * (1 + 1e-12) + MARGIN_REL * E
     a = Z.tanh_chord(pair.a, l, u)
-    return Z.Pair(a, e.width(a.G.shape[2])).with_fresh_error(rad)
+    e = Z.Form(e.c, e.G, e.r + slack)
+    return Z.Pair(a, e.width(a.G.shape[2]), balls).with_fresh_error(rad)
+
+
+def _spread_norm(e: Z.Form, s: np.ndarray) -> np.ndarray:
+    """[B]: a bound on ||diag(t) e||_2 over |t| <= s and every value of the affine form e: the smaller of
+    the componentwise one (||s max|e| ||_2) and sqrt(N) ||diag(s) G||_2 (the N symbols in [-1, 1] have
+    ||eps||_2 <= sqrt(N); the signed sums of the generators are kept) plus the centre's and remainder's."""
+    comp = np.sqrt(((s * e.mag()) ** 2).sum(1))
+    N = e.G.shape[2]
+    spec = Z.spectral_norm(s[:, :, None] * e.G) * np.sqrt(N) + np.sqrt(((s * (np.abs(e.c) + e.r)) ** 2).sum(1))
+    return np.minimum(comp, spec * (1 + 1e-12))
 
 
 def case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) -> np.ndarray:
@@ -376,7 +395,7 @@ def case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) ->
             fo = L.out_frac.astype(np.float64)
             codes = (m.out_lo_code * 2.0 ** (-fo[:len(m.out_lo_code)]),
                      m.out_hi_code * 2.0 ** (-fo[:len(m.out_hi_code)]))
-            err = _clamp_err(pair.e.mag(), np.minimum(pl, ph), np.maximum(pl, ph), p.out_clip, codes)
+            err = _clamp_err(pair.err_mag(), np.minimum(pl, ph), np.maximum(pl, ph), p.out_clip, codes)
             return np.where(np.isnan(err), np.inf, err)  # an unbounded clamp gap (inf * 0) stays unbounded
         pair = _tanh_pair(m, pair, (pl, ph))
     raise CertifyError("int16 certification: the network does not end in a linear layer")  # pragma: no cover

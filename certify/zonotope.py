@@ -21,7 +21,7 @@ over every path from it. r collects only float64 rounding (a relative widening o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -122,12 +122,66 @@ def tanh_chord(y: Form, l: np.ndarray, u: np.ndarray) -> Form:
     return fresh(out, (dmax - dmin) / 2 * (1 + 1e-12))
 
 
+def spectral_norm(A: np.ndarray) -> np.ndarray:
+    """Upper bound on the largest singular value of each A[b] ([B, m, n] -> [B]): the top eigenvalue of the
+    smaller Gram matrix, widened for the rounding of the Gram product (<= n eps ||A||_F^2) and of eigvalsh
+    (<= p(n) eps ||A||_2^2), both far below MARGIN_REL."""
+    if A.shape[1] == 0 or A.shape[2] == 0:
+        return np.zeros(A.shape[0])
+    if A.shape[1] > A.shape[2]:
+        A = A.transpose(0, 2, 1)
+    lam = np.linalg.eigvalsh(A @ A.transpose(0, 2, 1))[:, -1]
+    return np.sqrt(np.maximum(lam, 0.0) * (1 + MARGIN_REL) + MARGIN_REL * (A * A).sum((1, 2)))
+
+
+@dataclass
+class Balls:
+    """sum_k L_k u_k over unit l2 balls ||u_k||_2 <= 1 of their own (L_k [B, n, K_k]): an error term known
+    only by a Euclidean norm bound, mapped exactly by the later layers. Its value's component j is at most
+    sum_k ||L_k[j]||_2; a diagonal factor diag(t) with |t| <= s maps it into the ball of radius
+    sum_k ||diag(s) L_k||_2 (spectral norms), whatever t is: an uncertain slope does not break the signed
+    sums of the later weights, as it does for box symbols."""
+
+    L: list[np.ndarray] = field(default_factory=list)
+
+    def mag(self, B: int, n: int) -> np.ndarray:
+        out = np.zeros((B, n))
+        for L in self.L:
+            out += np.sqrt((L * L).sum(2))
+        return out * (1 + 1e-12)
+
+    def linear(self, M: np.ndarray) -> tuple[Balls, np.ndarray]:
+        """M value (M [out, in]) and the float64 slack of the product per component (for the error's r)."""
+        if not self.L:
+            return self, 0.0
+        rows = self.mag(self.L[0].shape[0], M.shape[1])
+        return Balls([M @ L for L in self.L]), MARGIN_REL * (rows @ np.abs(M).T)
+
+    def scale(self, s: np.ndarray) -> tuple[Balls, np.ndarray]:
+        if not self.L:
+            return self, 0.0
+        rows = self.mag(*s.shape)
+        return Balls([s[:, :, None] * L for L in self.L]), MARGIN_REL * np.abs(s) * rows
+
+    def closure(self, s: np.ndarray) -> np.ndarray:
+        """[B]: a bound on ||diag(t) value||_2 over |t| <= s [B, n]."""
+        out = np.zeros(s.shape[0])
+        for L in self.L:
+            out += spectral_norm(s[:, :, None] * L)
+        return out
+
+    def add(self, L: np.ndarray) -> Balls:
+        return Balls(self.L + [L])
+
+
 @dataclass
 class Pair:
-    """The real value a and the integer's error e over shared symbols."""
+    """The real value a and the integer's error e over shared symbols (plus, optionally, error terms known
+    by their Euclidean norm only: balls)."""
 
     a: Form
     e: Form
+    balls: Balls = field(default_factory=Balls)
 
     @property
     def n_sym(self) -> int:
@@ -135,17 +189,24 @@ class Pair:
 
     def aligned(self) -> Pair:
         N = self.n_sym
-        return Pair(self.a.width(N), self.e.width(N))
+        return Pair(self.a.width(N), self.e.width(N), self.balls)
 
     def with_fresh_error(self, rad: np.ndarray) -> Pair:
         p = self.aligned()
         e = fresh(p.e, rad)
-        return Pair(p.a.width(e.G.shape[2]), e)
+        return Pair(p.a.width(e.G.shape[2]), e, self.balls)
 
     def with_fresh_real(self, a: Form) -> Pair:
         N = max(a.G.shape[2], self.e.G.shape[2])
-        return Pair(a.width(N), self.e.width(N))
+        return Pair(a.width(N), self.e.width(N), self.balls)
+
+    def err_mag(self) -> np.ndarray:
+        """max |e| per value: the affine part's and the balls'."""
+        B, n = self.e.c.shape
+        return self.e.mag() + self.balls.mag(B, n)
 
     def int_range(self) -> tuple[np.ndarray, np.ndarray]:
-        """The integer value's range a + e (correlated)."""
-        return (self.a + self.e).range()
+        """The integer value's range a + e (correlated; the balls by their magnitude)."""
+        lo, hi = (self.a + self.e).range()
+        b = self.balls.mag(*lo.shape)
+        return lo - b, hi + b
