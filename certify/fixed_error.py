@@ -430,11 +430,18 @@ def _analyse(net, model: IntModel, lo: np.ndarray, hi: np.ndarray):
     return bnb.concat_leaves(parts)
 
 
+def box_bound(net, model: IntModel, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The certified |integer - N| per output over the box [lo, hi] (1-D) as one sub-box (what `rpod codegen
+    --precision int16` states in its manifest)."""
+    return _analyse(net, model, lo[None], hi[None]).extra["int16_err"][0]
+
+
 def bound_over_box(net, model: IntModel, lo: np.ndarray, hi: np.ndarray, limits: np.ndarray,
                    max_leaves: int = 64, log=None) -> dict[str, Any]:
     """The certified |integer - N| per output over the box [lo, hi] (1-D), by splitting the sub-boxes of
     largest bound / limit (up to max_leaves, bnb.CHUNK per round; split axis: branch-and-bound's), and
-    the bound on the single state at the worst sub-box's centre (what splitting tends to)."""
+    the bound on the single state at the worst sub-box's centre (what splitting tends to). A half keeps
+    the smaller of its own bound and its parent's (both hold on it: the bound is not monotone in the box)."""
     from rpod.certify import bnb
 
     res = _analyse(net, model, lo[None], hi[None])
@@ -447,12 +454,14 @@ def bound_over_box(net, model: IntModel, lo: np.ndarray, hi: np.ndarray, limits:
         halves = [bnb.split(res.lo[i], res.hi[i], res.score[i]) for i in pick]
         new_lo = np.array([h[k] for h in halves for k in (0, 2)])
         new_hi = np.array([h[k] for h in halves for k in (1, 3)])
-        res = bnb.concat_leaves([bnb.take_leaves(res, keep), _analyse(net, model, new_lo, new_hi)])
+        child = _analyse(net, model, new_lo, new_hi)
+        child.extra["int16_err"] = np.minimum(child.extra["int16_err"], np.repeat(res.extra["int16_err"][pick], 2, 0))
+        res = bnb.concat_leaves([bnb.take_leaves(res, keep), child])
         if log:
             log(f"int16 bound: {len(res.lo)} sub-boxes, max bound / limit {float(ratio.max()):.4g}")
     err = res.extra["int16_err"]
     worst = int(np.argmax((err / limits).max(1)))
     centre = (res.lo[worst] + res.hi[worst]) / 2
-    point = _analyse(net, model, centre[None], centre[None]).extra["int16_err"][0]
+    point = box_bound(net, model, centre, centre)
     return {"bound": err.max(0), "whole_box": whole, "sub_boxes": int(len(res.lo)), "at_a_point": point,
             "point": centre}

@@ -12,7 +12,7 @@ certificate.json (format rpod-certificate/1, precision int16): box, method, sub_
                 the whole box as one, on the single state at the worst sub-box's centre, the sampled
                 maxima (C against N in float64) and certified/sampled, the hemisphere test's flip
                 margin (the region is |w . x| > flip_margin), the accumulators' largest magnitude, the
-                SIL's int16 tolerance and the generator's own bound (for comparison)
+                SIL's int16 tolerance and the manifest's bound (the same engine on the envelope as one box)
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 
 from rpod.certify import fixed_error as FE
 from rpod.certify.cert_summary import CertifiedBox, CertifiedModel, CertifyRun
-from rpod.certify.netread import CertifyError, Net
+from rpod.certify.netread import CertifyError, Net, read_net
 from rpod.common.fileio import write_text_atomic
 from rpod.common.onnx_metadata import INT16_TOLERANCE_FRACTION
 from rpod.common.records import Record
@@ -82,7 +82,7 @@ def integer_model(onnx_path: Path, cdir: Path, man: dict) -> FE.IntModel:
                                    f"{onnx_path.name}: only unmodified generated C is certified")
     net = Q.lower(passes.optimise(build_program(load_model(onnx_path))))
     lo32, hi32 = (np.array(env[k], dtype=np.float32).astype(np.float64) for k in ("lo", "hi"))
-    q, _ = Q.choose(net, lo32, hi32)
+    q, _ = Q.choose(net, lo32, hi32, read_net(onnx_path))
     return FE.IntModel.from_data(Q.integer_model_data(q))
 
 
@@ -168,7 +168,7 @@ def _fixed_point_section(net: Net, model: FE.IntModel, res: dict, X: np.ndarray,
         raise RuntimeError(f"internal: a sampled |C - N| {sampled.tolist()} exceeds the certified bound "
                            f"{bound.tolist()}")
     tol = INT16_TOLERANCE_FRACTION * limits
-    generator = man.get("fixed_point", {}).get("certified_bound")
+    stated = man.get("fixed_point", {}).get("certified_bound")
     return {"C_minus_N": bound.tolist(), "C_minus_N_over_limit": (bound / limits).tolist(),
             "whole_box_as_one": res["whole_box"].tolist(), "at_a_point": res["at_a_point"].tolist(),
             "point": res["point"].tolist(), "sampled_max_C_minus_N": sampled.tolist(),
@@ -176,7 +176,7 @@ def _fixed_point_section(net: Net, model: FE.IntModel, res: dict, X: np.ndarray,
             "C_minus_N_certified_over_sampled": (bound / np.maximum(sampled, 1e-300)).tolist(),
             "flip_margin": margin, "certified_region": "every binary32 state of the box with |w . x| > flip_margin",
             "sil_tolerance": tol.tolist(), "within_sil_tolerance": bool(np.all(bound <= tol)),
-            "generator_bound": generator, "statement": _statement(bound, res["at_a_point"], sampled, tol)}
+            "manifest_bound": stated, "statement": _statement(bound, res["at_a_point"], sampled, tol)}
 
 
 def _statement(bound: np.ndarray, point: np.ndarray, sampled: np.ndarray, tol: np.ndarray) -> str:
@@ -188,9 +188,9 @@ def _statement(bound: np.ndarray, point: np.ndarray, sampled: np.ndarray, tol: n
             f"{float((bound / tol).max()):.3g} x it, {float((bound / np.maximum(sampled, 1e-300)).max()):.3g} x "
             f"the sampled maximum, while on the single state at the worst sub-box's centre it is "
             f"{float((point / tol).max()):.3g} x the tolerance: over a sub-box each hidden tanh's slope ranges over "
-            f"its pre-activation's interval, and an error carried through it is bounded with that slope's spread "
-            f"(independently per unit), which falls only as every input's width does. The tolerance itself rests "
-            f"on the SIL's samples.")
+            f"its pre-activation's interval, and an error carried through it is bounded for every slope in that "
+            f"range (the spread as a Euclidean ball), which shrinks only as every input's width does. The "
+            f"tolerance itself rests on the SIL's samples.")
 
 
 def _update_manifest(cdir: Path, cert: dict, text: str) -> None:

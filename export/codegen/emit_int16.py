@@ -15,14 +15,16 @@ from typing import Any
 import jinja2
 import numpy as np
 
+from rpod.certify.netread import Net
 from rpod.common.onnx_metadata import IOInfo
 from rpod.export.codegen import quantize as Q
 from rpod.export.codegen.emit import comment, format_rows
 from rpod.export.codegen.ir import CodegenError, Program
 
-CERT_METHOD = ("interval bound propagation over the envelope (export/bounds.py) of values and errors: "
-               "weight, bias, input and requantisation roundings, exhaustively measured integer tanh error, "
-               "tanh' bounded per unit on its interval; float64 evaluation widened outward")
+CERT_METHOD = ("certify/fixed_error over the envelope as one box (the engine of `rpod certify`, which also splits "
+               "it into sub-boxes): affine forms of the network's values and of the integers' errors (weight, bias, "
+               "input and requantisation roundings, the exhaustively measured integer tanh error), each tanh's "
+               "slope spread as a Euclidean ball through the later layers; float64 widened outward")
 
 
 def _block_comment(text: str, indent: str = "") -> list[str]:
@@ -179,22 +181,22 @@ def _fixed_point_table(io: IOInfo, q: Q.QNet, cert: dict[str, Any], fo: np.ndarr
                             "q -> -q, the same attitude)" if flip else "every binary32 input in the envelope",
         "flip_margin": cert["flip_margin"],
         "method": CERT_METHOD,
-        "layer_error_bounds": [float(np.max(L["err"])) for L in cert["layers"]],
     }
     return fixed
 
 
-def render(prog: Program, io: IOInfo, env: jinja2.Environment,
-           ctx: dict[str, Any]) -> tuple[dict[str, bytes], dict[str, Any]]:
+def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, Any],
+           bound_net: Net) -> tuple[dict[str, bytes], dict[str, Any]]:
     """The int16 files (<prefix>.c, <prefix>.h, rpod_qmlp.h) and the manifest's fixed_point table.
-    ctx: the float generator's template context (names, status, metadata, ...), extended here."""
+    ctx: the float generator's template context (names, status, metadata, ...), extended here; bound_net:
+    the same model as the certifier reads it (certify/netread), for the certified bound that picks fh."""
     net = Q.lower(prog)
     if io.envelope is None:
         raise CodegenError("--precision int16 needs the validated input envelope (metadata rpod.envelope) "
                            "to choose its scales")
     lo, hi = np.array(io.envelope["lo"], dtype=np.float64), np.array(io.envelope["hi"], dtype=np.float64)
     lo32, hi32 = lo.astype(np.float32).astype(np.float64), hi.astype(np.float32).astype(np.float64)
-    q, cert = Q.choose(net, lo32, hi32)
+    q, cert = Q.choose(net, lo32, hi32, bound_net)
     tanh_base, tanh_slope, clamp_bits = _tanh_tables(Q.TANH_TABLE_FRAC - q.fh)  # one Q(fh) for every tanh layer
     arrays, flip = _front_arrays(net, q, tanh_base, tanh_slope)
     layer_arrays, layer_ctx = _layer_arrays(net, q)

@@ -215,11 +215,12 @@ def _manifest(prog: Program, io: IOInfo, prec: Prec, prefix: str, onnx_sha: str,
 
 
 def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, Any],
-            narrowed: dict[str, Any] | None, fixed: bool = False,
-            rta: RtaOptions | None = None) -> tuple[dict[str, bytes], dict[str, Any]]:
+            narrowed: dict[str, Any] | None, fixed: bool = False, rta: RtaOptions | None = None,
+            source: Path | None = None) -> tuple[dict[str, bytes], dict[str, Any]]:
     """All output files in memory and the manifest. `prov` is provenance.model_provenance() of the model
     (its sha256 and that of every external-data file), `narrowed` the double -> float record or None,
-    `fixed` the int16 fixed-point step (export/qcodegen.py) instead of the float one, `rta` the run-time
+    `fixed` the int16 fixed-point step (export/qcodegen.py) instead of the float one (with `source`, the ONNX
+    file: its bound is the certifier's, on the model as certify/netread reads it), `rta` the run-time
     assurance layer's scenario and precision (export/codegen/emit_rta.py) or None."""
     onnx_sha = prov["model"]["sha256"]
     analysis = passes.analyse(prog, prec.pad)
@@ -252,7 +253,11 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
     }
     fixed_point = None
     if fixed:  # --precision int16: the integer step function and kernels (export/qcodegen.py)
-        qfiles, fixed_point = qcodegen.render(prog, io, env, ctx)
+        from rpod.certify.netread import read_net
+
+        if source is None:
+            raise CodegenError("--precision int16 needs the ONNX file (its certified bound is read from it)")
+        qfiles, fixed_point = qcodegen.render(prog, io, env, ctx, read_net(source))
         files.update(qfiles)
     else:
         files["rpod_mlp.h"] = kernels.render(used, prec.name).encode()
@@ -407,6 +412,6 @@ def generate(onnx_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     prov = provenance.model_provenance(path)
     rta = None if rta_scenario is None else RtaOptions(rta_scenario, rta_precision)
     files, manifest = _render(prog, io, PRECISIONS.get(precision, PRECISIONS["float"]), prefix, prov,
-                              _narrowing(model, precision), fixed=precision == "int16", rta=rta)
+                              _narrowing(model, precision), fixed=precision == "int16", rta=rta, source=path)
     _write_atomic(Path(out_dir), files)
     return manifest

@@ -1,4 +1,4 @@
-"""Fixed-point (int16) form of a network, its scales, a bit-exact integer model and a sound error bound.
+"""Fixed-point (int16) form of a network: its scales, a bit-exact integer model, the format by the certified bound.
 
 `rpod codegen --precision int16` compiles this integer form (export/qcodegen.py prints it as C). Steps:
 
@@ -16,13 +16,10 @@
    gives the smallest certified error bound.
 3. `run(qnet, x)`: the integer controller in numpy int64, bit-exact with the generated C (tests check
    both against each other), for the error measurements.
-4. `certify(net, qnet, envelope)`: a sound bound on |integer controller - real network| per output over
-   the envelope, by interval propagation of values (the certifier's interval rules, certify/ops.py, with
-   this module's widening WIDEN_REL / WIDEN_ABS) and of errors: every rounding of a
-   weight, a bias, an input conversion and a requantisation, and the integer tanh's exhaustively measured
-   error, with tanh's derivative bounded on each unit's interval. It holds wherever both take the same
-   flip branch, that is wherever |w . x| > `flip_margin` (also returned); at |w . x| <= flip_margin the
-   integer code may flip where the real network does not (q and -q are the same attitude).
+4. `choose(net, envelope, bound_net)`: the hidden format fh whose integer controller has the smallest
+   sound bound on |integer controller - real network| over the envelope, computed by the certifier's
+   engine (certify/fixed_error, from `integer_model_data`: the integers the C holds) and written to the
+   manifest as it is: one bound engine for the generator and `rpod certify`.
 
 Rounding conventions (the C uses the same): round-half-away-from-zero for float -> fixed conversions,
 round half up for requantisation (the input stage `(t >> s) + ((t >> (s - 1)) & 1)`; dense layers
@@ -38,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from rpod.certify import ops as intervals
+from rpod.certify.netread import Net
 from rpod.export.codegen.ir import CodegenError, Const, Program, Ref
 from rpod.export.codegen.passes import main_path
 
@@ -53,11 +51,8 @@ TANH_SAT = TANH_SEGMENTS << TANH_SEG_BITS   # 8.0 in Q16: beyond, tanh is +-1
 TANH_TABLE_FRAC = 15         # table entries in Q15 (uint16, 0 .. 32768)
 BLOCK = 4                    # dense outputs computed together (register-blocked)
 MAX_FRAC = 100               # any Q format is at most Q100 (input codes of tiny ranges)
-WIDEN_REL = 1e-10            # outward widening of every interval computed here (float64 rounding: < 1e-13)
+WIDEN_REL = 1e-10            # outward widening of the envelope's first-layer input interval (fz)
 WIDEN_ABS = 1e-300           # and an absolute one, so a zero-width result still widens
-_TABLE_TANH = intervals.ELEMENTWISE["tanh"]  # the op table's tanh: its interval rules and slope bound
-assert isinstance(_TABLE_TANH, intervals.Tanh)
-TANH: intervals.Tanh = _TABLE_TANH
 CLIP = intervals.ELEMENTWISE["clip"]
 
 
@@ -567,79 +562,30 @@ def run(q: QNet, x: np.ndarray, with_layers: bool = False) -> tuple[np.ndarray, 
 
 
 # ---------------------------------------------------------------------------------------------
-# 4. the error bound
+# 4. the format, by the certifier's bound
 
 
-def certify(net: RealNet, q: QNet, env_lo: np.ndarray, env_hi: np.ndarray) -> dict[str, Any]:
-    """Sound per-output bound on |run(q, x) - net.forward(x)| for x in [env_lo, env_hi] (binary32 inputs,
-    same flip branch; see the module docstring), with the per-layer intervals and errors it went through."""
-    f, qi = net.front, q.inp
-    m = np.maximum(np.abs(env_lo), np.abs(env_hi))
-    # input stage: conversion (1/2 code), multiplier and offset roundings, requantisation, clamp bounds
-    fxf = qi.fx.astype(np.float64)
-    k = qi.fz + qi.S.astype(np.float64)
-    ea = np.abs(qi.A - f.a * 2.0 ** (k - fxf))
-    ec = np.abs(qi.C - f.c * 2.0**k)
-    e_conv = (m * ea * 2.0 ** (fxf - k) + np.abs(f.a) * 2.0 ** (-fxf - 1) + ea * 2.0 ** (-k - 1)
-              + ec * 2.0 ** (-k) + 2.0 ** (-qi.fz - 1))
-    e_clamp = np.zeros(net.n_in)
-    for i in range(net.n_in):
-        for real, code in ((f.clip_lo[i], qi.lo_code[i]), (f.clip_hi[i], qi.hi_code[i])):
-            if np.isfinite(real) and abs(real) * 2**qi.fz <= INT16_MAX:
-                e_clamp[i] = max(e_clamp[i], abs(code / 2.0**qi.fz - real))
-    e = np.maximum(e_conv, e_clamp)
-    flip_margin = 0.0
-    if qi.flip_wr is not None:
-        assert f.flip_w is not None
-        ew = np.abs(qi.flip_wr - f.flip_w * 2.0 ** (qi.fr - fxf))
-        flip_margin = float(np.sum(np.abs(f.flip_w) * 2.0 ** (-fxf - 1) + ew * (m * 2.0 ** (fxf - qi.fr)
-                                                                                  + 2.0 ** (-qi.fr - 1))))
-    lo, hi = _front_interval(f, env_lo.astype(np.float64), env_hi.astype(np.float64))
-    report = [{"stage": "input", "lo": lo.tolist(), "hi": hi.tolist(), "err": e.tolist()}]
-    for layer, ql in zip(net.layers, q.layers):
-        plo, phi, _ = intervals.affine_interval(lo, hi, layer.w, layer.b, WIDEN_REL, WIDEN_ABS)
-        n_in, n_out = layer.w.shape
-        fw = ql.fw[:n_out].astype(np.float64)
-        dw = np.abs(ql.wq[:n_in, :n_out] * 2.0 ** (-fw) - layer.w)
-        bias = ql.bq[:n_out] - (1 << (ql.shift[:n_out] - 1))  # without the rounding constant
-        db = np.abs(bias * 2.0 ** (-fw - ql.fx_in) - layer.b)
-        mx = np.maximum(np.abs(lo), np.abs(hi)) + e  # |integer input| (real units)
-        ep = e @ np.abs(layer.w) + mx @ dw + db
-        ep = ep * (1 + WIDEN_REL) + WIDEN_ABS
-        if layer.act == "tanh":
-            ep = ep + 2.0 ** (-Z_FRAC - 1)  # requantisation to Q16
-            lip = TANH.slope_sup(plo - ep, phi + ep, WIDEN_REL, WIDEN_ABS)
-            e = tanh_q_error(int(ql.out_frac[0])) + lip * ep
-            lo, hi = intervals.widen(*TANH.monotone_range({}, plo, phi), 1.0, WIDEN_REL, WIDEN_ABS)
-            lo, hi = np.maximum(lo, TANH.image[0]), np.minimum(hi, TANH.image[1])
-        else:
-            fo = ql.out_frac[:n_out].astype(np.float64)
-            e = ep + 2.0 ** (-fo - 1)
-            for j in range(n_out):
-                for real, code in ((net.out_lo[j], q.out_lo_code[j]), (net.out_hi[j], q.out_hi_code[j])):
-                    if np.isfinite(real):
-                        e[j] = max(e[j], abs(code / 2.0 ** fo[j] - real))
-            lo, hi = CLIP.monotone_range({"lo": net.out_lo, "hi": net.out_hi}, plo, phi)
-        report.append({"stage": f"dense {len(report)} ({layer.act})", "pre_lo": plo.tolist(), "pre_hi": phi.tolist(),
-                       "err": e.tolist()})
-    bound = e * (1 + 1e-9) + 1e-12
-    return {"bound": bound, "flip_margin": flip_margin, "layers": report, "out_lo": lo, "out_hi": hi}
+def choose(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray, bound_net: Net) -> tuple[QNet, dict[str, Any]]:
+    """The hidden format fh (Q8 .. Q15) with the smallest certified error (relative to each output's clip
+    half-range, or absolute without a clip), the bound being the certifier's (certify/fixed_error, over
+    the envelope as one box, on `bound_net`: the same model as read by certify/netread); returns the QNet
+    and {"bound": per output, "flip_margin": the hemisphere test's margin of that bound}."""
+    from rpod.certify import fixed_error as FE
+    from rpod.certify.netread import CertifyError
 
-
-def choose(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray) -> tuple[QNet, dict[str, Any]]:
-    """The hidden format fh (Q8 .. Q15) with the smallest certified error (relative to each output's
-    clip half-range, or absolute without a clip); returns the QNet and its certificate."""
     span = np.where(np.isfinite(net.out_hi - net.out_lo), (net.out_hi - net.out_lo) / 2.0, 1.0)
+    flip_w = np.zeros(net.n_in) if net.front.flip_w is None else net.front.flip_w
     best = None
     for fh in range(8, 16):
         try:
             q = quantize(net, env_lo, env_hi, fh)
-        except CodegenError:
+            model = FE.IntModel.from_data(integer_model_data(q))
+            bound = FE.box_bound(bound_net, model, env_lo, env_hi)
+        except (CodegenError, CertifyError):
             continue
-        cert = certify(net, q, env_lo, env_hi)
-        score = float(np.max(cert["bound"] / span))
+        score = float(np.max(bound / span))
         if best is None or score < best[0]:
-            best = (score, q, cert)
+            best = (score, q, {"bound": bound, "flip_margin": FE.flip_margin(model, flip_w, env_lo, env_hi)})
     if best is None:
         raise CodegenError("--precision int16: no hidden fixed-point format fits this network")
     return best[1], best[2]
@@ -647,7 +593,7 @@ def choose(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray) -> tuple[QNet, 
 
 def integer_model_data(q: QNet) -> dict[str, Any]:
     """The integer controller as plain data (every integer the generated C holds, and the formats that
-    give them their meaning): what `rpod certify` bounds, independently of certify() above."""
+    give them their meaning): what certify/fixed_error bounds."""
     qi = q.inp
     return {
         "fx": qi.fx.tolist(), "x_sat": X_SAT, "fz": int(qi.fz),

@@ -78,7 +78,7 @@ def test_integer_evaluator_is_bit_identical_to_the_c(q16):
     assert np.array_equal(out.view(np.uint32), FE.run(q16["model"], x).astype(np.float32).view(np.uint32))
 
 
-def test_certificate_of_an_int16_directory_holds_and_beats_the_generators_bound(q16, tmp_path):
+def test_certificate_of_an_int16_directory_holds_and_refines_the_manifests_bound(q16, tmp_path):
     d = tmp_path / "c"
     shutil.copytree(q16["dir"], d)
     cert = certify(q16["onnx"], d, samples=4000, int16_leaves=32)
@@ -96,8 +96,20 @@ def test_certificate_of_an_int16_directory_holds_and_beats_the_generators_bound(
     x = x[np.all((x >= lo) & (x <= hi), axis=1)]
     err = _errors(q16, x).max(0)
     assert np.all(err <= bound) and np.all(err > 0)
-    assert np.all(bound < np.array(man["fixed_point"]["certified_bound"]))  # tighter than the generator's
+    stated = np.array(man["fixed_point"]["certified_bound"])  # the same engine on the envelope as one box ...
+    assert np.all(bound <= stated) and fp["manifest_bound"] == stated.tolist()  # ... which the sub-boxes refine
     assert np.all(np.array(fp["at_a_point"]) < bound)
+
+
+def test_the_manifests_bound_is_the_certifiers_on_the_envelope(q16):
+    """One bound engine: the number `rpod codegen --precision int16` writes is certify/fixed_error's on the
+    binary32 envelope as one box, for the integers the directory's C holds."""
+    env = q16["man"]["envelope"]
+    lo32, hi32 = (np.array(env[k], dtype=np.float32).astype(np.float64) for k in ("lo", "hi"))
+    stated = np.array(q16["man"]["fixed_point"]["certified_bound"])
+    assert np.array_equal(stated, FE.box_bound(q16["net"], q16["model"], lo32, hi32))
+    assert q16["man"]["fixed_point"]["flip_margin"] == FE.flip_margin(q16["model"], q16["net"].ops[0].weight[:, 0],
+                                                                     lo32, hi32)
 
 
 def test_bound_holds_and_is_tight_on_small_boxes(q16):
@@ -145,6 +157,35 @@ def test_a_wrong_shift_in_the_integers_raises_the_bound_with_the_error(q16):
     err_good = np.abs(FE.run(q16["model"], x) - real).max(0)
     assert np.all(err_bad <= bad) and np.any(err_bad > 5 * err_good)
     assert np.all(bad > good)
+
+
+def test_a_planted_defect_in_the_integers_fails_the_bit_identity_or_the_bound(q16):
+    """A wrong weight code in the integer model: the certifier's evaluator no longer equals the C (the
+    check every certificate runs). A wrong requantisation shift, evaluated as the integers say: its error
+    breaks the correct integers' certified bound on a small box (the bound is tight there)."""
+    from dataclasses import replace
+
+    from rpod.sil.qcertificate import check_against_c
+
+    lo, hi = q16["lo"], q16["hi"]
+    rng = np.random.default_rng(12)
+    x = _inside(q16, rng.uniform(lo, hi, (4000, lo.size)).astype(np.float32))
+    check_against_c(q16["model"], q16["dir"], x)  # the correct integers pass
+    layers = list(q16["model"].layers)
+    wq = layers[1].wq.copy()
+    wq[3, 7] += 64
+    bad_weight = replace(q16["model"], layers=layers[:1] + [replace(layers[1], wq=wq)] + layers[2:])
+    with pytest.raises(CertifyError, match="differs from the integer model"):
+        check_against_c(bad_weight, q16["dir"], x)
+    bad_shift = _shifted(q16["model"], 2, 0)
+    c = rng.uniform(lo, hi)
+    blo, bhi = np.maximum(c - 0.005 * (hi - lo), lo), np.minimum(c + 0.005 * (hi - lo), hi)
+    bound = FE.box_bound(q16["net"], q16["model"], blo, bhi)
+    xs = _inside(q16, rng.uniform(blo, bhi, (2000, lo.size)).astype(np.float32))
+    xs = xs[np.all((xs >= blo) & (xs <= bhi), axis=1)]
+    real = evaluate(q16["net"], xs.astype(np.float64))
+    assert np.all(np.abs(FE.run(q16["model"], xs) - real).max(0) <= bound)
+    assert np.any(np.abs(FE.run(bad_shift, xs) - real).max(0) > bound)
 
 
 def test_edited_c_is_refused(q16, tmp_path):

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from codegen_helpers import LIMITS, STRICT_FLAGS, ort_run, policy_model, relu_sigmoid_model, save
 
+from rpod.certify.netread import read_net
 from rpod.export.codegen import emit_int16 as qcodegen
 from rpod.export.codegen import passes
 from rpod.export.codegen import quantize as Q
@@ -43,7 +44,7 @@ def model(tmp_path_factory):
     env = manifest["envelope"]
     lo = np.array(env["lo"], dtype=np.float32).astype(np.float64)
     hi = np.array(env["hi"], dtype=np.float32).astype(np.float64)
-    q, cert = Q.choose(net, lo, hi)
+    q, cert = Q.choose(net, lo, hi, read_net(onnx_path))
     return {"onnx": onnx_path, "dir": root / "c", "manifest": manifest, "net": net, "q": q, "cert": cert,
             "lo": lo, "hi": hi, "c": CController(root / "c")}
 
@@ -364,9 +365,10 @@ def _plant_wrong_shift(c_dir: Path, dest: Path, array: str, channel: int) -> Pat
 
 
 def test_sil_int16_tolerance_is_a_fixed_fraction_that_a_wrong_shift_fails(shipped_q16, tmp_path):
-    """rpod sil on an int16 directory: open-loop tolerance = INT16_TOLERANCE_FRACTION x limit (not the
-    generator's own bound); the shipped C passes it, and the same C with one hidden channel's
-    requantisation shift one too large fails it, although it stays inside the generator's bound."""
+    """rpod sil on an int16 directory: open-loop tolerance = INT16_TOLERANCE_FRACTION x limit, whatever bound
+    the manifest states; the shipped C passes it, and the same C with one hidden channel's requantisation
+    shift one too large fails it (with a manifest claiming a bound a million times the limits), and its
+    error breaks the manifest's certified bound of the correct C as well."""
     from rpod.common.onnx_metadata import INT16_TOLERANCE_FRACTION, TOLERANCE_FRACTION
     from rpod.sil.harness import run_sil
 
@@ -378,13 +380,17 @@ def test_sil_int16_tolerance_is_a_fixed_fraction_that_a_wrong_shift_fails(shippe
     err = np.array(ol["max_abs_err_c_vs_torch"])
     assert np.any(err > TOLERANCE_FRACTION * LIMITS)  # the float tolerance alone would fail
     bad_dir = _plant_wrong_shift(c_dir, tmp_path / "bad", "k_l2_sh", 0)
+    man = json.loads((bad_dir / "manifest.json").read_text())
+    certified = np.array(man["fixed_point"]["certified_bound"])
+    man["fixed_point"]["certified_bound"] = (1e6 * LIMITS).tolist()
+    (bad_dir / "manifest.json").write_text(json.dumps(man))
     bad = run_sil(SHIPPED, bad_dir, onnx=onnx_path, runs=2, samples=400, latency_calls=50,
                   allow_modified_c=True)
     assert not bad["pass"] and not bad["open_loop"]["pass"]
     assert "open_loop.c_vs_torch" in bad["failed"]
+    assert np.allclose(bad["open_loop"]["tolerance"], INT16_TOLERANCE_FRACTION * LIMITS)
     bad_err = np.array(bad["open_loop"]["max_abs_err_c_vs_torch"])
-    generator_bound = np.array(json.loads((c_dir / "manifest.json").read_text())["fixed_point"]["certified_bound"])
-    assert np.all(bad_err <= generator_bound)  # the generator's bound as the tolerance would have passed it
+    assert np.any(bad_err > certified)  # a check against the certified bound catches the defect too
 
 
 def test_outside_the_envelope_the_integer_input_saturates_only_where_the_network_clips(model, sc):
