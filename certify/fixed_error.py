@@ -168,7 +168,7 @@ def check_accumulators(m: IntModel) -> list[int]:
 class Plan:
     """The real network's chain matched to the integer layers (real units throughout)."""
 
-    front: int                  # chain index of the input normalisation (diagonal affine)
+    front: int | None           # chain index of the input normalisation (diagonal affine; None: identity)
     clip: int | None            # chain index of its clip, if any
     dense: list[int]            # chain index of each integer layer's affine
     tanh: list[int | None]      # chain index of the tanh after it (None: the linear output layer)
@@ -177,15 +177,23 @@ class Plan:
 
 
 def plan(chain: Chain, m: IntModel) -> Plan:
-    """Match [diag affine, clip?, (affine, tanh)*, affine, clip?, positive diag affine?] to the integers."""
+    """Match [diag affine?, clip?, (affine, tanh)*, affine, clip?, positive diag affine?] to the integers
+    (without the first, an identity normalisation: the integers' input stage then codes x itself)."""
+    L = chain.layers
+    if L[0].kind == "affine" and _is_diag(affine_parts(L[0])[0]):
+        try:
+            return _match(chain, m, 0)
+        except CertifyError:
+            pass  # a diagonal first dense layer: try it as one
+    return _match(chain, m, None)
+
+
+def _match(chain: Chain, m: IntModel, front: int | None) -> Plan:
     L = chain.layers
     kinds = [(x.kind, (x.attrs or {}).get("fn")) for x in L]
-    k = 0
-    if kinds[0][0] != "affine" or not _is_diag(affine_parts(L[0])[0]):
-        raise CertifyError("int16 certification: the network must start with an elementwise normalisation")
-    front, k = 0, 1
+    k = 0 if front is None else 1
     clip = None
-    if k < len(L) and kinds[k] in (("elem", "clip"), ("elem", "clipv")):
+    if front is not None and k < len(L) and kinds[k] in (("elem", "clip"), ("elem", "clipv")):
         clip, k = k, k + 1
     dense: list[int] = []
     tanh: list[int | None] = []
@@ -264,8 +272,11 @@ def _front_pair(chain: Chain, p: Plan, m: IntModel, lo: np.ndarray, hi: np.ndarr
     """The first layer's input z: the real normalisation d x + c0 and the integer's error
     (s A^ - d) x + (C^ - c0) + fresh(the input code's and the requantisation's roundings), both affine in
     the box's inputs; the clip/clamp codes, where reachable, as a fresh interval of each."""
-    M0, c0 = affine_parts(chain.layers[p.front])
-    d = np.diag(M0)
+    if p.front is None:
+        d, c0 = np.ones(len(m.fx)), np.zeros(len(m.fx))
+    else:
+        M0, c0 = affine_parts(chain.layers[p.front])
+        d = np.diag(M0)
     fx = m.fx.astype(np.float64)
     a_int = m.A * 2.0 ** (fx - m.S - m.fz)
     c_int = m.C * 2.0 ** (-m.S.astype(np.float64) - m.fz)
@@ -279,7 +290,7 @@ def _front_pair(chain: Chain, p: Plan, m: IntModel, lo: np.ndarray, hi: np.ndarr
     e = x.scale(np.broadcast_to(s * a_int - d, (B, d.size)), c_int - c0)
     rnd = (np.abs(a_int) * 2.0 ** (-fx - 1) + 2.0 ** (-m.fz - 1)) * (1 + MARGIN_REL)
     pair = Z.Pair(a, e).with_fresh_error(np.broadcast_to(rnd, (B, d.size)).copy())
-    if p.clip is None:
+    if p.clip is None or p.front is None:
         return pair
     at = elem_attrs(chain.layers[p.clip])
     real = (np.broadcast_to(at["lo"], d.shape).astype(np.float64),
@@ -366,14 +377,25 @@ def _tanh_pair(m: IntModel, pair: Z.Pair, bounds) -> Z.Pair:
     return Z.Pair(a, e.width(a.G.shape[2]), balls).with_fresh_error(rad)
 
 
+SPREAD_POWERS = (0.5, 0.75)  # column weights d_k = ||A_k||^p tried in _spread_norm (the smallest bound is kept)
+
+
 def _spread_norm(e: Z.Form, s: np.ndarray) -> np.ndarray:
-    """[B]: a bound on ||diag(t) e||_2 over |t| <= s and every value of the affine form e: the smaller of
-    the componentwise one (||s max|e| ||_2) and sqrt(N) ||diag(s) G||_2 (the N symbols in [-1, 1] have
-    ||eps||_2 <= sqrt(N); the signed sums of the generators are kept) plus the centre's and remainder's."""
+    """[B]: a bound on ||diag(t) e||_2 over |t| <= s and every value of the affine form e = c + G eps + r:
+    the smaller of the componentwise one (||s max|e| ||_2) and, for A = diag(s) G, the column-weighted
+    ||A D^-1||_2 ||d||_2 (A eps = (A D^-1)(D eps) and ||D eps||_2 <= ||d||_2 for any d > 0: the signed sums
+    of the generators are kept, and many small symbols do not count as much as few large ones) plus the
+    centre's and remainder's ||s (|c| + r)||_2."""
     comp = np.sqrt(((s * e.mag()) ** 2).sum(1))
-    N = e.G.shape[2]
-    spec = Z.spectral_norm(s[:, :, None] * e.G) * np.sqrt(N) + np.sqrt(((s * (np.abs(e.c) + e.r)) ** 2).sum(1))
-    return np.minimum(comp, spec * (1 + 1e-12))
+    A = s[:, :, None] * e.G
+    col = np.sqrt((A * A).sum(1)) + 1e-300                                  # [B, N]
+    rest = np.sqrt(((s * (np.abs(e.c) + e.r)) ** 2).sum(1))
+    best = comp
+    for p in SPREAD_POWERS:
+        d = col ** p
+        weighted = Z.spectral_norm(A / d[:, None, :]) * np.sqrt((d * d).sum(1)) * (1 + 1e-9) + rest
+        best = np.minimum(best, weighted * (1 + 1e-12))
+    return best
 
 
 def case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) -> np.ndarray:

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import json
 import textwrap
+from pathlib import Path
 from typing import Any
 
 import jinja2
 import numpy as np
 
-from rpod.certify.netread import Net
+from rpod.certify.netread import CertifyError, read_net
 from rpod.common.onnx_metadata import IOInfo
 from rpod.export.codegen import quantize as Q
 from rpod.export.codegen.emit import comment, format_rows
@@ -186,11 +187,15 @@ def _fixed_point_table(io: IOInfo, q: Q.QNet, cert: dict[str, Any], fo: np.ndarr
 
 
 def render(prog: Program, io: IOInfo, env: jinja2.Environment, ctx: dict[str, Any],
-           bound_net: Net) -> tuple[dict[str, bytes], dict[str, Any]]:
+           source: Path) -> tuple[dict[str, bytes], dict[str, Any]]:
     """The int16 files (<prefix>.c, <prefix>.h, rpod_qmlp.h) and the manifest's fixed_point table.
-    ctx: the float generator's template context (names, status, metadata, ...), extended here; bound_net:
-    the same model as the certifier reads it (certify/netread), for the certified bound that picks fh."""
+    ctx: the float generator's template context (names, status, metadata, ...), extended here; source: the
+    ONNX file, read as the certifier reads it (certify/netread) for the certified bound that picks fh."""
     net = Q.lower(prog)
+    try:
+        bound_net = read_net(source)
+    except CertifyError as exc:
+        raise CodegenError(f"--precision int16: {exc}") from None
     if io.envelope is None:
         raise CodegenError("--precision int16 needs the validated input envelope (metadata rpod.envelope) "
                            "to choose its scales")

@@ -253,11 +253,9 @@ def _render(prog: Program, io: IOInfo, prec: Prec, prefix: str, prov: dict[str, 
     }
     fixed_point = None
     if fixed:  # --precision int16: the integer step function and kernels (export/qcodegen.py)
-        from rpod.certify.netread import read_net
-
         if source is None:
             raise CodegenError("--precision int16 needs the ONNX file (its certified bound is read from it)")
-        qfiles, fixed_point = qcodegen.render(prog, io, env, ctx, read_net(source))
+        qfiles, fixed_point = qcodegen.render(prog, io, env, ctx, source)
         files.update(qfiles)
     else:
         files["rpod_mlp.h"] = kernels.render(used, prec.name).encode()
