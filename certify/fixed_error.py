@@ -2,14 +2,16 @@
 
 The integer controller is given as data (`IntModel`: the input codes' formats, the normalisation's
 multipliers, offsets and shifts, every layer's int16 weights, int32 biases and requantisation shifts,
-the tanh table, the output clamps), not as the generator's own analysis: this module evaluates it
-itself (`run`, checked bit for bit against the generated C by the caller) and bounds its error against
-the network read from ONNX (`netread`), whose layer bounds come from the certifier's bound engine
-(bounds.chain_bounds: IBP + CROWN) on every sub-box of a branch-and-bound partition.
+the tanh table, the output clamps): this module evaluates it itself (`run`, checked bit for bit against
+the generated C by the caller) and bounds its error against the network read from ONNX (`netread`), whose
+layer bounds come from the certifier's bound engine (bounds.chain_bounds: IBP + CROWN) on every sub-box of
+a branch-and-bound partition. It is the only int16 error bound: `rpod codegen --precision int16` picks its
+hidden format by it and states it (box_bound, the envelope as one box) in its manifest.
 
 Error model, per sub-box and comparison case: affine forms (certify/zonotope) of the real values a_k of
 the chain and of the integer's errors e_k = a^_k - a_k, over shared noise symbols (the box's inputs, then a
-fresh symbol per value for each rounding and linearisation remainder), so that signs cancel as they do:
+fresh symbol per value for each rounding and linearisation remainder; and, for the error, Euclidean balls:
+terms known by an l2 norm only, mapped exactly by the later layers), so that signs cancel as they do:
 
 * input stage: (s A^ - d) x + (C^ - c0), affine in the inputs, + fresh(|A^| 2^-(fx+1) + half a code: the
   input conversion and the requantisation), and the clamp codes against the network's clip where reachable;
@@ -17,11 +19,12 @@ fresh symbol per value for each rounding and linearisation remainder), so that s
   wrong shift is a wrong weight; e -> (W^ - W) a + W^ e + (b^ - b) + fresh(half an output code: the shift
   floors; the bias carries the rounding constant or not, the centre b^ says which);
 * tanh: the real value by a chord linearisation over its interval (+ fresh remainder); the error by the
-  mean value theorem, s_mid e + fresh(s_rad max|e|), s in tanh' over the hull of the real and integer
-  pre-activations, + fresh(the integer tanh's largest error over the Q16 codes the integer pre-activation
-  can take on the sub-box, from an exhaustive table of every code's error per 2^-6 segment);
-* output: max |e| of the output's form, and the clamp codes against the network's (scaled) clip where
-  reachable.
+  mean value theorem, s e with s in tanh' over the hull of the real and integer pre-activations:
+  s_mid e + a ball of radius max ||diag(s - s_mid) e||_2 (spectral norms: column-weighted for the affine
+  part, plain for the balls), + fresh(the integer tanh's largest error over the Q16 codes the integer
+  pre-activation can take on the sub-box, from an exhaustive table of every code's error per 2^-6 segment);
+* output: max |e| of the output's form and balls, and the clamp codes against the network's (scaled)
+  clip where reachable.
 
 Every form is computed in float64 and widened outward. The bound holds wherever the integer hemisphere
 test agrees with the network's (|w . x| > flip_margin); the interval layer bounds of the bound engine

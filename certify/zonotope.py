@@ -16,7 +16,8 @@ over every path from it. r collects only float64 rounding (a relative widening o
 * tanh, real: a chord-slope linearisation over the value's interval, tanh(y) = lam y + mu + fresh(beta)
   (the remainder's exact range from the endpoints and the tangent points, as DeepZ does with its slope);
 * tanh, error: tanh(y + e) - tanh(y) = s e with s in tanh' over the hull of y and y + e (mean value
-  theorem): s_mid e + fresh(s_rad max|e| + the integer tanh's own error).
+  theorem): s_mid e + a ball (`Balls`) holding (s - s_mid) e by its Euclidean norm, + fresh(the integer
+  tanh's own error).
 """
 
 from __future__ import annotations

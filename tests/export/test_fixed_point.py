@@ -347,6 +347,60 @@ def test_shipped_policy_int16_docks_in_closed_loop(sc, shipped_q16):
     assert summarize(res, sc)["constraint_violations"] == 0  # and keeps every path constraint (issue 12)
 
 
+def _error_search(c: CController, net, lo: np.ndarray, hi: np.ndarray, margin: float, w: np.ndarray,
+                  rng: np.random.Generator) -> np.ndarray:
+    """max |C - N| per output (N: the ONNX network in float64) over uniform states, box corners and, from
+    the 4 worst states of each output, a coordinate search on that output's error (steps of 2^-1 .. 2^-12
+    of the box along every input, both ways, the better state kept); states inside the hemisphere test's
+    flip margin do not count."""
+    from rpod.certify.netread import evaluate
+
+    def err(x):
+        x = np.clip(x, lo, hi).astype(np.float32)
+        out, status = c.run(x)
+        assert np.all(status == 0)
+        e = np.abs(out.astype(np.float64) - evaluate(net, x.astype(np.float64)))
+        return np.where((np.abs(x.astype(np.float64) @ w) > margin)[:, None], e, 0.0)
+
+    x = np.concatenate([rng.uniform(lo, hi, (20000, lo.size)), np.where(rng.random((4000, lo.size)) < 0.5, lo, hi)])
+    e = err(x)
+    worst = e.max(0)
+    eye = np.eye(lo.size)
+    for j in range(e.shape[1]):
+        top = np.argsort(-e[:, j])[:4]
+        pts, best = x[top].copy(), e[top, j].copy()
+        for t in range(1, 13):
+            cand = np.concatenate([pts[:, None, :] + sg * (hi - lo) * 2.0 ** -t * eye[None] for sg in (1.0, -1.0)], 1)
+            cand = np.clip(cand, lo, hi)
+            ce = err(cand.reshape(-1, lo.size))[:, j].reshape(len(pts), -1)
+            k = ce.argmax(1)
+            better = ce[np.arange(len(pts)), k] > best
+            pts[better] = cand[np.arange(len(pts)), k][better]
+            best = np.maximum(best, ce.max(1))
+        worst[j] = max(worst[j], best.max())
+    return worst
+
+
+def test_shipped_policy_bound_holds_under_search_and_is_within_50x_of_it(shipped_q16):
+    """The shipped policy's int16 bound (the manifest's: certify/fixed_error on the envelope as one box)
+    contains |C - N| on sampled, corner and searched states, is at most 50x the worst found, and at most
+    1 % of the force limits and 2.5 % of the torque limits (its level when this test was written)."""
+    from rpod.certify import fixed_error as FE
+    from rpod.sil.qcertificate import integer_model
+
+    onnx_path, c_dir = shipped_q16
+    man = json.loads((c_dir / "manifest.json").read_text())
+    bound = np.array(man["fixed_point"]["certified_bound"])
+    net = read_net(onnx_path)
+    lo, hi = (np.array(man["envelope"][k], dtype=np.float32).astype(np.float64) for k in ("lo", "hi"))
+    w = net.ops[0].weight[:, 0]
+    margin = FE.flip_margin(integer_model(onnx_path, c_dir, man), w, lo, hi)
+    worst = _error_search(CController(c_dir), net, lo, hi, margin, w, np.random.default_rng(31))
+    assert np.all(worst > 0) and np.all(worst <= bound), (worst, bound)
+    assert np.all(bound <= 50 * worst), bound / worst
+    assert np.all(bound[:3] <= 0.01 * LIMITS[:3]) and np.all(bound[3:] <= 0.025 * LIMITS[3:]), bound / LIMITS
+
+
 def _plant_wrong_shift(c_dir: Path, dest: Path, array: str, channel: int) -> Path:
     """A copy of the generated directory whose requantisation shift `array`[channel] is one too large (the
     accumulator of that channel is halved once more: a quantiser that got one scale wrong)."""
