@@ -151,14 +151,15 @@ class Balls:
             out += np.sqrt((L * L).sum(2))
         return out * (1 + 1e-12)
 
-    def linear(self, M: np.ndarray) -> tuple[Balls, np.ndarray]:
+    def linear(self, M: np.ndarray) -> tuple[Balls, np.ndarray | float]:
         """M value (M [out, in]) and the float64 slack of the product per component (for the error's r)."""
         if not self.L:
             return self, 0.0
         rows = self.mag(self.L[0].shape[0], M.shape[1])
         return Balls([M @ L for L in self.L]), MARGIN_REL * (rows @ np.abs(M).T)
 
-    def scale(self, s: np.ndarray) -> tuple[Balls, np.ndarray]:
+    def scale(self, s: np.ndarray) -> tuple[Balls, np.ndarray | float]:
+        """diag(s) value (s [B, n]) and the float64 slack per component."""
         if not self.L:
             return self, 0.0
         rows = self.mag(*s.shape)
