@@ -54,8 +54,9 @@ IO_KEYS = (INPUTS, OUTPUTS, OUTPUT_LIMITS, ENVELOPE)
 # limit (rpod.output_limits): ONNX Runtime vs Torch at export, the generated C vs both in SIL.
 TOLERANCE_FRACTION = 1e-5
 # An int16 (fixed-point) controller agrees with the policy within this fraction of each limit: a fixed
-# budget, independent of the generator's own error analysis (the shipped policy's worst sampled error is
-# 0.03 % of the force and 0.14 % of the torque limits; a wrong requantisation shift costs tens of percent).
+# budget, independent of the bound the manifest states (certify/fixed_error's; the shipped policy's worst
+# sampled error is 0.03 % of the force and 0.14 % of the torque limits, its certified bound 0.67 % and 2.1 %;
+# one hidden channel's requantisation shift one too large costs 1 to 6 %).
 INT16_TOLERANCE_FRACTION = 5e-3
 
 
