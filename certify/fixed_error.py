@@ -2,14 +2,16 @@
 
 The integer controller is given as data (`IntModel`: the input codes' formats, the normalisation's
 multipliers, offsets and shifts, every layer's int16 weights, int32 biases and requantisation shifts,
-the tanh table, the output clamps), not as the generator's own analysis: this module evaluates it
-itself (`run`, checked bit for bit against the generated C by the caller) and bounds its error against
-the network read from ONNX (`netread`), whose layer bounds come from the certifier's bound engine
-(bounds.chain_bounds: IBP + CROWN) on every sub-box of a branch-and-bound partition.
+the tanh table, the output clamps): this module evaluates it itself (`run`, checked bit for bit against
+the generated C by the caller) and bounds its error against the network read from ONNX (`netread`), whose
+layer bounds come from the certifier's bound engine (bounds.chain_bounds: IBP + CROWN) on every sub-box of
+a branch-and-bound partition. It is the only int16 error bound: `rpod codegen --precision int16` picks its
+hidden format by it and states it (box_bound, the envelope as one box) in its manifest.
 
 Error model, per sub-box and comparison case: affine forms (certify/zonotope) of the real values a_k of
 the chain and of the integer's errors e_k = a^_k - a_k, over shared noise symbols (the box's inputs, then a
-fresh symbol per value for each rounding and linearisation remainder), so that signs cancel as they do:
+fresh symbol per value for each rounding and linearisation remainder; and, for the error, Euclidean balls:
+terms known by an l2 norm only, mapped exactly by the later layers), so that signs cancel as they do:
 
 * input stage: (s A^ - d) x + (C^ - c0), affine in the inputs, + fresh(|A^| 2^-(fx+1) + half a code: the
   input conversion and the requantisation), and the clamp codes against the network's clip where reachable;
@@ -17,11 +19,12 @@ fresh symbol per value for each rounding and linearisation remainder), so that s
   wrong shift is a wrong weight; e -> (W^ - W) a + W^ e + (b^ - b) + fresh(half an output code: the shift
   floors; the bias carries the rounding constant or not, the centre b^ says which);
 * tanh: the real value by a chord linearisation over its interval (+ fresh remainder); the error by the
-  mean value theorem, s_mid e + fresh(s_rad max|e|), s in tanh' over the hull of the real and integer
-  pre-activations, + fresh(the integer tanh's largest error over the Q16 codes the integer pre-activation
-  can take on the sub-box, from an exhaustive table of every code's error per 2^-6 segment);
-* output: max |e| of the output's form, and the clamp codes against the network's (scaled) clip where
-  reachable.
+  mean value theorem, s e with s in tanh' over the hull of the real and integer pre-activations:
+  s_mid e + a ball of radius max ||diag(s - s_mid) e||_2 (spectral norms: column-weighted for the affine
+  part, plain for the balls), + fresh(the integer tanh's largest error over the Q16 codes the integer
+  pre-activation can take on the sub-box, from an exhaustive table of every code's error per 2^-6 segment);
+* output: max |e| of the output's form and balls, and the clamp codes against the network's (scaled)
+  clip where reachable.
 
 Every form is computed in float64 and widened outward. The bound holds wherever the integer hemisphere
 test agrees with the network's (|w . x| > flip_margin); the interval layer bounds of the bound engine
@@ -168,7 +171,7 @@ def check_accumulators(m: IntModel) -> list[int]:
 class Plan:
     """The real network's chain matched to the integer layers (real units throughout)."""
 
-    front: int                  # chain index of the input normalisation (diagonal affine)
+    front: int | None           # chain index of the input normalisation (diagonal affine; None: identity)
     clip: int | None            # chain index of its clip, if any
     dense: list[int]            # chain index of each integer layer's affine
     tanh: list[int | None]      # chain index of the tanh after it (None: the linear output layer)
@@ -177,15 +180,23 @@ class Plan:
 
 
 def plan(chain: Chain, m: IntModel) -> Plan:
-    """Match [diag affine, clip?, (affine, tanh)*, affine, clip?, positive diag affine?] to the integers."""
+    """Match [diag affine?, clip?, (affine, tanh)*, affine, clip?, positive diag affine?] to the integers
+    (without the first, an identity normalisation: the integers' input stage then codes x itself)."""
+    L = chain.layers
+    if L[0].kind == "affine" and _is_diag(affine_parts(L[0])[0]):
+        try:
+            return _match(chain, m, 0)
+        except CertifyError:
+            pass  # a diagonal first dense layer: try it as one
+    return _match(chain, m, None)
+
+
+def _match(chain: Chain, m: IntModel, front: int | None) -> Plan:
     L = chain.layers
     kinds = [(x.kind, (x.attrs or {}).get("fn")) for x in L]
-    k = 0
-    if kinds[0][0] != "affine" or not _is_diag(affine_parts(L[0])[0]):
-        raise CertifyError("int16 certification: the network must start with an elementwise normalisation")
-    front, k = 0, 1
+    k = 0 if front is None else 1
     clip = None
-    if k < len(L) and kinds[k] in (("elem", "clip"), ("elem", "clipv")):
+    if front is not None and k < len(L) and kinds[k] in (("elem", "clip"), ("elem", "clipv")):
         clip, k = k, k + 1
     dense: list[int] = []
     tanh: list[int | None] = []
@@ -264,8 +275,11 @@ def _front_pair(chain: Chain, p: Plan, m: IntModel, lo: np.ndarray, hi: np.ndarr
     """The first layer's input z: the real normalisation d x + c0 and the integer's error
     (s A^ - d) x + (C^ - c0) + fresh(the input code's and the requantisation's roundings), both affine in
     the box's inputs; the clip/clamp codes, where reachable, as a fresh interval of each."""
-    M0, c0 = affine_parts(chain.layers[p.front])
-    d = np.diag(M0)
+    if p.front is None:
+        d, c0 = np.ones(len(m.fx)), np.zeros(len(m.fx))
+    else:
+        M0, c0 = affine_parts(chain.layers[p.front])
+        d = np.diag(M0)
     fx = m.fx.astype(np.float64)
     a_int = m.A * 2.0 ** (fx - m.S - m.fz)
     c_int = m.C * 2.0 ** (-m.S.astype(np.float64) - m.fz)
@@ -279,7 +293,7 @@ def _front_pair(chain: Chain, p: Plan, m: IntModel, lo: np.ndarray, hi: np.ndarr
     e = x.scale(np.broadcast_to(s * a_int - d, (B, d.size)), c_int - c0)
     rnd = (np.abs(a_int) * 2.0 ** (-fx - 1) + 2.0 ** (-m.fz - 1)) * (1 + MARGIN_REL)
     pair = Z.Pair(a, e).with_fresh_error(np.broadcast_to(rnd, (B, d.size)).copy())
-    if p.clip is None:
+    if p.clip is None or p.front is None:
         return pair
     at = elem_attrs(chain.layers[p.clip])
     real = (np.broadcast_to(at["lo"], d.shape).astype(np.float64),
@@ -322,7 +336,7 @@ def _clamped(pair: Z.Pair, bounds, real, codes) -> Z.Pair:
 
 def _dense_pair(M: np.ndarray, c: np.ndarray, L: IntLayer, pair: Z.Pair) -> Z.Pair:
     """One integer dense layer (before its activation): a -> M a + c, e -> (W^ - W) a + W^ e + (b^ - b)
-    + fresh(half an output code: the shift's floor, centred by the bias)."""
+    + fresh(half an output code: the shift's floor, centred by the bias); the error's balls -> W^ balls."""
     n_out, n_in = M.shape
     if L.wq.shape[0] < n_in or L.wq.shape[1] < n_out or np.any(L.wq[n_in:, :n_out]):
         raise CertifyError("int16 certification: a layer's integer weights do not fit the network's shape")
@@ -334,27 +348,57 @@ def _dense_pair(M: np.ndarray, c: np.ndarray, L: IntLayer, pair: Z.Pair) -> Z.Pa
     pair = pair.aligned()
     a = pair.a.linear(M, c)
     e = pair.a.linear((w_int - M.T).T, b_int - c) + pair.e.linear(w_int.T)
+    balls, slack = pair.balls.linear(w_int.T)
+    e = Z.Form(e.c, e.G, e.r + slack)
     B = a.c.shape[0]
-    return Z.Pair(a, e).with_fresh_error(np.broadcast_to(half * (1 + MARGIN_REL), (B, n_out)).copy())
+    return Z.Pair(a, e, balls).with_fresh_error(np.broadcast_to(half * (1 + MARGIN_REL), (B, n_out)).copy())
 
 
 def _tanh_pair(m: IntModel, pair: Z.Pair, bounds) -> Z.Pair:
     """Both through tanh: the real one by its chord linearisation over its interval, the error by the mean
-    value theorem over the hull of the real and integer pre-activations, plus the integer tanh's own
-    error over the codes the integer pre-activation can take."""
+    value theorem over the hull of the real and integer pre-activations, s e = s_mid e + (s - s_mid) e,
+    plus the integer tanh's own error over the codes the integer pre-activation can take (a fresh symbol
+    per value). The spread (s - s_mid) e, |s - s_mid| <= s_rad per value, becomes one ball of radius
+    _spread_norm(affine part) + sum ||diag(s_rad) L_k||_2 (the balls' spectral norms), so that the later
+    layers' signed weight sums still cancel on it."""
     pair = pair.aligned()
     al, ah = pair.a.range()
     l, u = np.maximum(al, bounds[0]), np.minimum(ah, bounds[1])
     l, u = np.minimum(l, u), np.maximum(l, u)
-    E = pair.e.mag()
+    E = pair.err_mag()
     il, ih = pair.int_range()
     il, ih = np.maximum(il, l - E), np.minimum(ih, u + E)
     dl, dh = deriv_range({"fn": "tanh"}, np.minimum(l, il), np.maximum(u, ih))
     s_mid, s_rad = (dl + dh) / 2, (dh - dl) / 2
     e = pair.e.scale(s_mid)
-    rad = (s_rad * E + _tanh_site(m, il, ih)) * (1 + 1e-12) + MARGIN_REL * E
+    balls, slack = pair.balls.scale(s_mid)
+    R = (pair.balls.closure(s_rad) + _spread_norm(pair.e, s_rad)) * (1 + 1e-9)
+    balls = balls.add(R[:, None, None] * np.eye(s_rad.shape[1])[None])
+    rad = _tanh_site(m, il, ih) * (1 + 1e-12) + MARGIN_REL * E
     a = Z.tanh_chord(pair.a, l, u)
-    return Z.Pair(a, e.width(a.G.shape[2])).with_fresh_error(rad)
+    e = Z.Form(e.c, e.G, e.r + slack)
+    return Z.Pair(a, e.width(a.G.shape[2]), balls).with_fresh_error(rad)
+
+
+SPREAD_POWERS = (0.5, 0.75)  # column weights d_k = ||A_k||^p tried in _spread_norm (the smallest bound is kept)
+
+
+def _spread_norm(e: Z.Form, s: np.ndarray) -> np.ndarray:
+    """[B]: a bound on ||diag(t) e||_2 over |t| <= s and every value of the affine form e = c + G eps + r:
+    the smaller of the componentwise one (||s max|e| ||_2) and, for A = diag(s) G, the column-weighted
+    ||A D^-1||_2 ||d||_2 (A eps = (A D^-1)(D eps) and ||D eps||_2 <= ||d||_2 for any d > 0: the signed sums
+    of the generators are kept, and many small symbols do not count as much as few large ones) plus the
+    centre's and remainder's ||s (|c| + r)||_2."""
+    comp = np.sqrt(((s * e.mag()) ** 2).sum(1))
+    A = s[:, :, None] * e.G
+    col = np.sqrt((A * A).sum(1)) + 1e-300                                  # [B, N]
+    rest = np.sqrt(((s * (np.abs(e.c) + e.r)) ** 2).sum(1))
+    best = comp
+    for p in SPREAD_POWERS:
+        d = col ** p
+        weighted = Z.spectral_norm(A / d[:, None, :]) * np.sqrt((d * d).sum(1)) * (1 + 1e-9) + rest
+        best = np.minimum(best, weighted * (1 + 1e-12))
+    return best
 
 
 def case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) -> np.ndarray:
@@ -376,7 +420,7 @@ def case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) ->
             fo = L.out_frac.astype(np.float64)
             codes = (m.out_lo_code * 2.0 ** (-fo[:len(m.out_lo_code)]),
                      m.out_hi_code * 2.0 ** (-fo[:len(m.out_hi_code)]))
-            err = _clamp_err(pair.e.mag(), np.minimum(pl, ph), np.maximum(pl, ph), p.out_clip, codes)
+            err = _clamp_err(pair.err_mag(), np.minimum(pl, ph), np.maximum(pl, ph), p.out_clip, codes)
             return np.where(np.isnan(err), np.inf, err)  # an unbounded clamp gap (inf * 0) stays unbounded
         pair = _tanh_pair(m, pair, (pl, ph))
     raise CertifyError("int16 certification: the network does not end in a linear layer")  # pragma: no cover
@@ -411,11 +455,18 @@ def _analyse(net, model: IntModel, lo: np.ndarray, hi: np.ndarray):
     return bnb.concat_leaves(parts)
 
 
+def box_bound(net, model: IntModel, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The certified |integer - N| per output over the box [lo, hi] (1-D) as one sub-box (what `rpod codegen
+    --precision int16` states in its manifest)."""
+    return _analyse(net, model, lo[None], hi[None]).extra["int16_err"][0]
+
+
 def bound_over_box(net, model: IntModel, lo: np.ndarray, hi: np.ndarray, limits: np.ndarray,
                    max_leaves: int = 64, log=None) -> dict[str, Any]:
     """The certified |integer - N| per output over the box [lo, hi] (1-D), by splitting the sub-boxes of
     largest bound / limit (up to max_leaves, bnb.CHUNK per round; split axis: branch-and-bound's), and
-    the bound on the single state at the worst sub-box's centre (what splitting tends to)."""
+    the bound on the single state at the worst sub-box's centre (what splitting tends to). A half keeps
+    the smaller of its own bound and its parent's (both hold on it: the bound is not monotone in the box)."""
     from rpod.certify import bnb
 
     res = _analyse(net, model, lo[None], hi[None])
@@ -428,12 +479,14 @@ def bound_over_box(net, model: IntModel, lo: np.ndarray, hi: np.ndarray, limits:
         halves = [bnb.split(res.lo[i], res.hi[i], res.score[i]) for i in pick]
         new_lo = np.array([h[k] for h in halves for k in (0, 2)])
         new_hi = np.array([h[k] for h in halves for k in (1, 3)])
-        res = bnb.concat_leaves([bnb.take_leaves(res, keep), _analyse(net, model, new_lo, new_hi)])
+        child = _analyse(net, model, new_lo, new_hi)
+        child.extra["int16_err"] = np.minimum(child.extra["int16_err"], np.repeat(res.extra["int16_err"][pick], 2, 0))
+        res = bnb.concat_leaves([bnb.take_leaves(res, keep), child])
         if log:
             log(f"int16 bound: {len(res.lo)} sub-boxes, max bound / limit {float(ratio.max()):.4g}")
     err = res.extra["int16_err"]
     worst = int(np.argmax((err / limits).max(1)))
     centre = (res.lo[worst] + res.hi[worst]) / 2
-    point = _analyse(net, model, centre[None], centre[None]).extra["int16_err"][0]
+    point = box_bound(net, model, centre, centre)
     return {"bound": err.max(0), "whole_box": whole, "sub_boxes": int(len(res.lo)), "at_a_point": point,
             "point": centre}

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from codegen_helpers import LIMITS, STRICT_FLAGS, ort_run, policy_model, relu_sigmoid_model, save
 
+from rpod.certify.netread import read_net
 from rpod.export.codegen import emit_int16 as qcodegen
 from rpod.export.codegen import passes
 from rpod.export.codegen import quantize as Q
@@ -43,7 +44,7 @@ def model(tmp_path_factory):
     env = manifest["envelope"]
     lo = np.array(env["lo"], dtype=np.float32).astype(np.float64)
     hi = np.array(env["hi"], dtype=np.float32).astype(np.float64)
-    q, cert = Q.choose(net, lo, hi)
+    q, cert = Q.choose(net, lo, hi, read_net(onnx_path))
     return {"onnx": onnx_path, "dir": root / "c", "manifest": manifest, "net": net, "q": q, "cert": cert,
             "lo": lo, "hi": hi, "c": CController(root / "c")}
 
@@ -346,6 +347,60 @@ def test_shipped_policy_int16_docks_in_closed_loop(sc, shipped_q16):
     assert summarize(res, sc)["constraint_violations"] == 0  # and keeps every path constraint (issue 12)
 
 
+def _error_search(c: CController, net, lo: np.ndarray, hi: np.ndarray, margin: float, w: np.ndarray,
+                  rng: np.random.Generator) -> np.ndarray:
+    """max |C - N| per output (N: the ONNX network in float64) over uniform states, box corners and, from
+    the 4 worst states of each output, a coordinate search on that output's error (steps of 2^-1 .. 2^-12
+    of the box along every input, both ways, the better state kept); states inside the hemisphere test's
+    flip margin do not count."""
+    from rpod.certify.netread import evaluate
+
+    def err(x):
+        x = np.clip(x, lo, hi).astype(np.float32)
+        out, status = c.run(x)
+        assert np.all(status == 0)
+        e = np.abs(out.astype(np.float64) - evaluate(net, x.astype(np.float64)))
+        return np.where((np.abs(x.astype(np.float64) @ w) > margin)[:, None], e, 0.0)
+
+    x = np.concatenate([rng.uniform(lo, hi, (20000, lo.size)), np.where(rng.random((4000, lo.size)) < 0.5, lo, hi)])
+    e = err(x)
+    worst = e.max(0)
+    eye = np.eye(lo.size)
+    for j in range(e.shape[1]):
+        top = np.argsort(-e[:, j])[:4]
+        pts, best = x[top].copy(), e[top, j].copy()
+        for t in range(1, 13):
+            cand = np.concatenate([pts[:, None, :] + sg * (hi - lo) * 2.0 ** -t * eye[None] for sg in (1.0, -1.0)], 1)
+            cand = np.clip(cand, lo, hi)
+            ce = err(cand.reshape(-1, lo.size))[:, j].reshape(len(pts), -1)
+            k = ce.argmax(1)
+            better = ce[np.arange(len(pts)), k] > best
+            pts[better] = cand[np.arange(len(pts)), k][better]
+            best = np.maximum(best, ce.max(1))
+        worst[j] = max(worst[j], best.max())
+    return worst
+
+
+def test_shipped_policy_bound_holds_under_search_and_is_within_50x_of_it(shipped_q16):
+    """The shipped policy's int16 bound (the manifest's: certify/fixed_error on the envelope as one box)
+    contains |C - N| on sampled, corner and searched states, is at most 50x the worst found, and at most
+    1 % of the force limits and 2.5 % of the torque limits (its level when this test was written)."""
+    from rpod.certify import fixed_error as FE
+    from rpod.sil.qcertificate import integer_model
+
+    onnx_path, c_dir = shipped_q16
+    man = json.loads((c_dir / "manifest.json").read_text())
+    bound = np.array(man["fixed_point"]["certified_bound"])
+    net = read_net(onnx_path)
+    lo, hi = (np.array(man["envelope"][k], dtype=np.float32).astype(np.float64) for k in ("lo", "hi"))
+    w = net.ops[0].weight[:, 0]
+    margin = FE.flip_margin(integer_model(onnx_path, c_dir, man), w, lo, hi)
+    worst = _error_search(CController(c_dir), net, lo, hi, margin, w, np.random.default_rng(31))
+    assert np.all(worst > 0) and np.all(worst <= bound), (worst, bound)
+    assert np.all(bound <= 50 * worst), bound / worst
+    assert np.all(bound[:3] <= 0.01 * LIMITS[:3]) and np.all(bound[3:] <= 0.025 * LIMITS[3:]), bound / LIMITS
+
+
 def _plant_wrong_shift(c_dir: Path, dest: Path, array: str, channel: int) -> Path:
     """A copy of the generated directory whose requantisation shift `array`[channel] is one too large (the
     accumulator of that channel is halved once more: a quantiser that got one scale wrong)."""
@@ -364,9 +419,10 @@ def _plant_wrong_shift(c_dir: Path, dest: Path, array: str, channel: int) -> Pat
 
 
 def test_sil_int16_tolerance_is_a_fixed_fraction_that_a_wrong_shift_fails(shipped_q16, tmp_path):
-    """rpod sil on an int16 directory: open-loop tolerance = INT16_TOLERANCE_FRACTION x limit (not the
-    generator's own bound); the shipped C passes it, and the same C with one hidden channel's
-    requantisation shift one too large fails it, although it stays inside the generator's bound."""
+    """rpod sil on an int16 directory: open-loop tolerance = INT16_TOLERANCE_FRACTION x limit, whatever bound
+    the manifest states; the shipped C passes it, and the same C with one hidden channel's requantisation
+    shift one too large fails it (with a manifest claiming a bound a million times the limits), and its
+    error breaks the manifest's certified bound of the correct C as well."""
     from rpod.common.onnx_metadata import INT16_TOLERANCE_FRACTION, TOLERANCE_FRACTION
     from rpod.sil.harness import run_sil
 
@@ -378,13 +434,17 @@ def test_sil_int16_tolerance_is_a_fixed_fraction_that_a_wrong_shift_fails(shippe
     err = np.array(ol["max_abs_err_c_vs_torch"])
     assert np.any(err > TOLERANCE_FRACTION * LIMITS)  # the float tolerance alone would fail
     bad_dir = _plant_wrong_shift(c_dir, tmp_path / "bad", "k_l2_sh", 0)
+    man = json.loads((bad_dir / "manifest.json").read_text())
+    certified = np.array(man["fixed_point"]["certified_bound"])
+    man["fixed_point"]["certified_bound"] = (1e6 * LIMITS).tolist()
+    (bad_dir / "manifest.json").write_text(json.dumps(man))
     bad = run_sil(SHIPPED, bad_dir, onnx=onnx_path, runs=2, samples=400, latency_calls=50,
                   allow_modified_c=True)
     assert not bad["pass"] and not bad["open_loop"]["pass"]
     assert "open_loop.c_vs_torch" in bad["failed"]
+    assert np.allclose(bad["open_loop"]["tolerance"], INT16_TOLERANCE_FRACTION * LIMITS)
     bad_err = np.array(bad["open_loop"]["max_abs_err_c_vs_torch"])
-    generator_bound = np.array(json.loads((c_dir / "manifest.json").read_text())["fixed_point"]["certified_bound"])
-    assert np.all(bad_err <= generator_bound)  # the generator's bound as the tolerance would have passed it
+    assert np.any(bad_err > certified)  # a check against the certified bound catches the defect too
 
 
 def test_outside_the_envelope_the_integer_input_saturates_only_where_the_network_clips(model, sc):
