@@ -112,7 +112,7 @@ def _unions() -> dict[str, Any]:
         "reason": "Both unions reinterpret the bytes of the object, which C99 defines for unions (6.5.2.3, "
                   "footnote 82): floats cross the API as their IEEE-754 bit patterns with no arithmetic "
                   "(the step then has no floating-point operation at all), and the dense kernels read two "
-                  "int16 as the operand of the dual multiply-accumulate __smlad and two words per LDRD. "
+                  "int16 as the operand of the dual multiply-accumulate SMLAD and two words per LDRD. "
                   "Every union object is written through one member and read through another of the same "
                   "size, no padding; the tests compare every bit with the integer model on x86-64 and on "
                   "Cortex-M3/M4F/M7."}
@@ -122,14 +122,17 @@ def _ldrd_asm() -> dict[str, Any]:
     return {
         "tool": "review", "rule": "1.2", "category": "Advisory", "file": "rpod_qmlp.h",
         "pattern": r"__asm__",
-        "where": "rpod_q_ldrd, compiled only when RPOD_QMLP_DSP is 1 (Armv7E-M with the DSP extension, "
+        "where": "rpod_q_block_dsp, compiled only when RPOD_QMLP_DSP is 1 (Armv7E-M with the DSP extension, "
                  "little-endian, RPOD_QMLP_PORTABLE not defined)",
-        "reason": "GNU __asm__ (a language extension) for one LDRD with post-increment: GCC splits 64-bit "
-                  "loads into two LDR whenever registers are short, and the single load of two weight words "
-                  "per two __smlad is what brings the Cortex-M4F step under 25,000 instructions (34,790 "
-                  "before). It only loads; the arithmetic stays in C and ACLE, and rpod pil compares every "
-                  "call with the host build. Directive 4.3 is met: the assembly is isolated in that one "
-                  "function; every other target and any build with RPOD_QMLP_PORTABLE compiles plain C."}
+        "reason": "GNU __asm__ (a language extension) for the dense block's inner loop: per input pair one LDM "
+                  "of the block's four weight words into r8-r11 and four SMLAD, one LDRD per two input pairs. "
+                  "GCC loads each weight word with its own LDR or splits LDRD when registers are short, and C "
+                  "cannot ask for an LDM (its register list fills in ascending register order); the loop is "
+                  "what brings the Cortex-M4F step from 23,821 to about 21,400 instructions. The sums are the "
+                  "same exact integers as the portable C's (every partial sum proven within int32), and rpod "
+                  "pil compares every call with the host build. Directive 4.3 is met: the assembly is isolated "
+                  "in that one function; every other target and any build with RPOD_QMLP_PORTABLE compiles "
+                  "plain C."}
 
 
 def _fpu_asm(precision: str, used: set[str]) -> list[dict[str, Any]]:

@@ -388,6 +388,20 @@ def render_block(data: dict[str, Json | None]) -> str:
     return "\n".join(lines + [END]) + "\n"
 
 
+def pil_cost(t: Json) -> str:
+    """One PIL target's cost for the README: median instructions per call, per multiply-add of the network
+    and llvm-mca's cycle estimate, each where the JSON has it."""
+    ins = t["instructions_per_call"]["median"]
+    extra = []
+    per_mac = t.get("instructions_per_multiply_add")
+    if per_mac is not None:
+        extra.append(f"{num(per_mac)} per multiply-add")
+    est = t.get("cycles_estimate")
+    if est:
+        extra.append(f"~{num(est['cycles_per_call_estimate'])} cycles, llvm-mca estimate")
+    return num(ins) + (f" ({'; '.join(extra)})" if extra else "")
+
+
 def readme_table(data: dict[str, Json | None]) -> str:
     """The README's short table: docking, C agreement and latency, PIL instructions, faults with the RTA."""
     rows = []
@@ -408,8 +422,7 @@ def readme_table(data: dict[str, Json | None]) -> str:
     for key, label in (("pil", "float"), ("pil_int16", "int16")):
         runs = data.get(key)
         if runs:
-            rows += [[f"instructions per call, {label}, {t['target']} (QEMU)",
-                      num(t["instructions_per_call"]["median"])] for t in runs["targets"]]
+            rows += [[f"instructions per call, {label}, {t['target']} (QEMU)", pil_cost(t)] for t in runs["targets"]]
     if faults:
         rta = [row["policy+rta"] for row in faults["cases"].values() if "policy+rta" in row]
         violating, collisions = sum(r["violating_runs"] for r in rta), sum(r["collisions"] for r in rta)

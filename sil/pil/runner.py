@@ -224,6 +224,15 @@ def probe_states(sc: Scenario, seed: int) -> np.ndarray:
     return np.concatenate([x, wild, flipped, bad])
 
 
+def dense_multiply_adds(info: CInfo) -> int | None:
+    """The multiply-adds of one evaluation of the network: in x out summed over the dense layers of the
+    manifest (padding the kernels add is not counted); None without a layer table."""
+    layers = info.manifest.get("layers") or []
+    if not layers:
+        return None
+    return int(sum(int(L["in"]) * int(L["out"]) for L in layers))
+
+
 def count_summary(v: np.ndarray) -> dict:
     v = np.asarray(v, dtype=np.float64)
     if v.size == 0:
@@ -280,6 +289,8 @@ class PilTarget(Record):
     instructions_per_call: dict[str, Any]  # count_summary of a full evaluation's calls
     cycles_estimate: dict | None
     instructions_per_call_all_calls: dict[str, Any]
+    multiply_adds_per_call: int | None  # the dense layers' multiply-adds (dense_multiply_adds)
+    instructions_per_multiply_add: float | None  # median instructions per call / multiply_adds_per_call
     instruction_method: str = ("QEMU TCG plugin pil_icount_plugin.so: guest instructions executed from the "
                                "step function's first instruction to its return, on every call "
                                "(deterministic; QEMU is not cycle accurate)")
@@ -452,6 +463,7 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
     instr = count_summary(_evaluation_counts(counts_a, flight, closed))
     instr_all = count_summary(counts_a)
     per_call_s = (instr["max"] / tgt.clock_hz) if instr["max"] is not None else None
+    macs = dense_multiply_adds(info)
     return PilTarget(
         target=tgt.name, machine=tgt.machine, fpu=tgt.fpu, cpu_flags=list(tgt.cpu_flags),
         compile=fw.compile_flags, c_dir=str(info.c_dir), prefix=info.prefix, precision=info.precision,
@@ -466,6 +478,8 @@ def run_pil(c_dir: str | os.PathLike, target: str = "cortex-m7", runs: int = 20,
         instructions_per_call=instr,
         cycles_estimate=flight.cycle_est,
         instructions_per_call_all_calls=instr_all,
+        multiply_adds_per_call=macs,
+        instructions_per_multiply_add=(instr["median"] / macs) if macs and instr["median"] is not None else None,
         systick_crosscheck=SystickCrosscheck(ns_per_tick=ns_per_tick, max_abs_dev_instructions=tick_dev),
         stack=PilStack(painted_max_bytes=int(ctrl.stack_max), fstack_usage_step_bytes=fw.step_static_stack,
                        fstack_usage=fw.stack_usage),

@@ -151,6 +151,18 @@ def test_make_measure_runs_every_command_the_results_page_names():
                 assert lines.index(reader) > min(i for i, w in enumerate(lines) if f"--out {written}" in w)
 
 
+def test_readme_pil_rows_show_per_multiply_add_and_the_cycle_estimate_where_the_json_has_them():
+    from rpod.sim.results import pil_cost
+
+    t = {"instructions_per_call": {"median": 23821.0}, "instructions_per_multiply_add": 23821 / 18783,
+         "cycles_estimate": {"cycles_per_call_estimate": 28540, "cpu": "cortex-m4"}}
+    assert pil_cost(t) == "23,821 (1.27 per multiply-add; ~28,540 cycles, llvm-mca estimate)"
+    t3 = {"instructions_per_call": {"median": 57706.0}, "instructions_per_multiply_add": 57706 / 18783,
+          "cycles_estimate": None}
+    assert pil_cost(t3) == "57,706 (3.07 per multiply-add)"
+    assert pil_cost({"instructions_per_call": {"median": 57706.0}}) == "57,706"  # a pil.json from before
+
+
 def test_results_renderer_names_the_command_of_a_missing_file(tmp_path):
     from rpod.sim.results import main
 

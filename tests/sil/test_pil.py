@@ -153,6 +153,8 @@ def test_pil_int16_docks_bit_identical_within_the_instruction_goal(pil_int16, ta
     assert cl["docked_pil"] == cl["docked_sil"] == 2 and cl["outcome_mismatches"] == 0 and cl["max_state_dev"] == 0.0
     i = r["instructions_per_call"]
     assert MACS / 2 <= i["min"] and i["max"] <= goal  # at least one __smlad or two MLA per two products
+    assert r["multiply_adds_per_call"] == MACS + 13  # and the hemisphere test's 13 -> 1 MatMul
+    assert r["instructions_per_multiply_add"] == i["median"] / (MACS + 13)
     assert r["sizes_controller"][".data"] == 0 and r["sizes_controller"][".bss"] == 0
 
 
