@@ -57,6 +57,32 @@ def _wide(ql: Q.QLayer) -> list[str]:
     return out
 
 
+def _wide32(ql: Q.QLayer) -> list[str]:
+    """The same weights widened to int32 for cores without SMLAD (rpod_q_weight_t): block of 4 outputs,
+    input, the block's four outputs side by side -> w(i, o) for o = 4k .. 4k + 3."""
+    w = ql.wq
+    return [str(int(w[i, o])) for blk in range(ql.n_out_pad // Q.BLOCK) for i in range(ql.n_in_pad)
+            for o in range(blk * Q.BLOCK, (blk + 1) * Q.BLOCK)]
+
+
+def _weight_bytes_int32(q: Q.QNet) -> int:
+    """The weight and bias bytes of the build without SMLAD: the padded weights as int32 (_wide32)."""
+    return int(sum(4 * ql.n_in_pad * ql.n_out_pad + 4 * ql.bq.size for ql in q.layers))
+
+
+def _weight_arrays(j: int, node: str, ql: Q.QLayer) -> str:
+    """Dense layer j's weights in both layouts, the one the kernels read chosen by the preprocessor."""
+    what = (f"Dense {j} weights, node \"{node}\": int16 codes w * 2^fw[o] (per output channel fw in "
+            f"{int(ql.fw.min())} .. {int(ql.fw.max())}), {ql.n_in} inputs (+{ql.n_in_pad - ql.n_in} zero) x "
+            f"{ql.n_out} outputs (+{ql.n_out_pad - ql.n_out} zero)")
+    dsp = _array("rpod_q_wide_t", f"k_l{j}_w", _wide(ql),
+                 f"{what}, in groups of {2 * Q.BLOCK} outputs x input pairs", 3)
+    wide = _array("int32_t", f"k_l{j}_w", _wide32(ql),
+                  f"{what}, widened to int32 (no SMLAD: one LDM brings four, no sign extension), blocks of "
+                  f"{Q.BLOCK} outputs, input by input", 12)
+    return f"#if RPOD_QMLP_DSP\n{dsp}\n#else\n{wide}\n#endif"
+
+
 def _tanh_tables(out_shift: int) -> tuple[list[int], list[int], int]:
     """The kernel's tanh tables for one output format Q(15 - out_shift): base[i] = (table[i] << seg_bits)
     + 2^(seg_bits + out_shift - 1) (the rounding constant) and slope[i] = table[i + 1] - table[i],
@@ -74,11 +100,18 @@ def _tanh_tables(out_shift: int) -> tuple[list[int], list[int], int]:
     return base, slope, bits
 
 
+def input_hi_word(q: Q.QNet) -> bool:
+    """True when every input shift S is at least 32: the C then takes the affine map's high word
+    (rpod_q_affine) instead of shifting 64 bits by a variable count."""
+    return bool(np.all(q.inp.S >= 32))
+
+
 def _front_arrays(net: Q.RealNet, q: Q.QNet, tanh_base: list[int],
                   tanh_slope: list[int]) -> tuple[list[str], dict[str, Any] | None]:
     """The C arrays before the first layer (envelope, input formats, hemisphere flip, normalisation,
     first-layer clamp) and the tanh table, and the flip's template context (None without a flip)."""
     qi = q.inp
+    hi_word = input_hi_word(q)
     if q.env_lo_bits is None or q.env_hi_bits is None:
         raise CodegenError("int16 code needs the model's validated envelope (rpod.envelope)")
     arrays = [
@@ -100,8 +133,11 @@ def _front_arrays(net: Q.RealNet, q: Q.QNet, tanh_base: list[int],
     arrays += [
         _array("int32_t", "k_in_a", [str(int(v)) for v in qi.A],
                "Input affine map (normalisation) as integers: multiplier A ...", 4),
-        _array("int64_t", "k_in_c", [_i64(v) for v in qi.C], "... offset C ...", 2),
-        _array("uint8_t", "k_in_s", [f"{int(v)}u" for v in qi.S], "... and shift S", 13),
+        _array("int64_t", "k_in_c", [_i64(int(c) + (1 << (int(s) - 1))) for c, s in zip(qi.C, qi.S)],
+               "... offset C plus the rounding constant 2^(S - 1) ...", 2),
+        _array("uint8_t", "k_in_s", [f"{int(v) - 32 * hi_word}u" for v in qi.S],
+               "... and shift S" + (" - 32 (every S >= 32: rpod_q_affine shifts the high word)" if hi_word else ""),
+               13),
         _array("int16_t", "k_in_lo", [str(int(v)) for v in qi.lo_code],
                f"First-layer input clamp in Q{qi.fz} (the ONNX Clip, int16 saturation)", 8),
         _array("int16_t", "k_in_hi", [str(int(v)) for v in qi.hi_code], "... upper bounds", 8),
@@ -120,12 +156,7 @@ def _layer_arrays(net: Q.RealNet, q: Q.QNet) -> tuple[list[str], list[dict[str, 
     src = "ha"
     for j, (_layer, ql) in enumerate(zip(net.layers, q.layers), start=1):
         node = comment(net.nodes.get(f"layer{j}", ""))
-        arrays.append(_array(
-            "rpod_q_wide_t", f"k_l{j}_w", _wide(ql),
-            f"Dense {j} weights, node \"{node}\": int16 codes w * 2^fw[o] (per output channel fw in "
-            f"{int(ql.fw.min())} .. {int(ql.fw.max())}), {ql.n_in} inputs (+{ql.n_in_pad - ql.n_in} zero) x "
-            f"{ql.n_out} outputs (+{ql.n_out_pad - ql.n_out} zero), in groups of {2 * Q.BLOCK} outputs x input pairs",
-            3))
+        arrays.append(_weight_arrays(j, node, ql))
         arrays.append(_array("int32_t", f"k_l{j}_b", [str(int(v)) for v in ql.bq],
                              f"Dense {j} bias, int32 in Q(fx_in {ql.fx_in} + fw[o]); proven max |accumulator| "
                              f"{int(ql.acc_bound.max())} <= 2^31 - 1 for every input", 8))
@@ -167,7 +198,8 @@ def _fixed_point_table(io: IOInfo, q: Q.QNet, cert: dict[str, Any], fo: np.ndarr
                     "weights_fw": [[int(v) for v in ql.fw[:ql.n_out]] for ql in q.layers],
                     "tanh_input": Q.Z_FRAC, "output_frac": [int(v) for v in fo]},
         "accumulator_bound": [int(ql.acc_bound.max()) for ql in q.layers],
-        "weight_bytes": q.weight_bytes, "scratch_stack_bytes": stack,
+        "weight_bytes": q.weight_bytes, "weight_bytes_without_dsp": _weight_bytes_int32(q),
+        "scratch_stack_bytes": stack,
         "tanh": {"method": f"Q15 table at 2^-6 steps over [0, 8) + linear interpolation, odd, +-1 beyond 8; "
                            f"output rounded to Q{q.fh}", "max_abs_err": tanh_err,
                  "measured": "exhaustively over every Q16 input code (export/quantize.tanh_q_error)"},
@@ -208,6 +240,7 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment,
     c.update({
         "arrays": arrays, "flip": flip, "fz": qi.fz, "layers": layer_ctx, "buf_pairs": buf_pairs, "acc_len": acc_len,
         "stack_bytes": stack, "buf_quads": (buf_pairs + 1) // 2, "weight_bytes": q.weight_bytes,
+        "weight_bytes_int32": _weight_bytes_int32(q),
         "affine_note": f"Normalisation and clip ({comment(net.nodes.get('affine', ''))}, "
                        f"{comment(net.nodes.get('clip', ''))})",
         "formats_note": textwrap.wrap(
@@ -215,7 +248,7 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment,
             f"Q{qi.fz}; hidden activations int16 Q{q.fh}; weights int16 Q(fw) per output channel; accumulators int32; "
             f"tanh input Q16; outputs Q(k_out_frac).", 96),
         "x_sat": Q.X_SAT, "clamp_bits": clamp_bits, "seg_bits": Q.TANH_SEG_BITS,
-        "tanh_out_shift": Q.TANH_TABLE_FRAC - q.fh,
+        "tanh_out_shift": Q.TANH_TABLE_FRAC - q.fh, "in_hi_word": input_hi_word(q),
     })
     prefix = ctx["prefix"]
     files = {

@@ -108,6 +108,22 @@ def test_c_is_bit_identical_to_the_integer_model(model):
     assert set(status.tolist()) == {-1, 0, 1}
 
 
+def test_the_64_bit_input_shift_gives_the_same_bits_as_the_high_word(model, monkeypatch, tmp_path):
+    """The input map's two forms (rpod_q_affine): a model whose shifts are all >= 32 gets the high-word
+    form (the one every other test runs); the 64-bit shift, generated when some shift is below 32, forced on
+    the same model must give the integer model's bits too."""
+    assert np.all(model["q"].inp.S >= 32) and qcodegen.input_hi_word(model["q"])
+    assert "int32_t rpod_q_affine" in (model["dir"] / "rpod_qmlp.h").read_text()
+    monkeypatch.setattr(qcodegen, "input_hi_word", lambda q: False)
+    generate(model["onnx"], tmp_path / "c", precision="int16")
+    assert "int64_t rpod_q_affine" in (tmp_path / "c" / "rpod_qmlp.h").read_text()
+    x = np.concatenate([_samples(model, 4000, 21), _corners(model, 500, 22),
+                        _samples(model, 500, 23) * np.float32(40.0)])  # far outside: the clamp
+    out, status = CController(tmp_path / "c").run(x)
+    ref, ref_status = Q.run(model["q"], x)
+    assert np.array_equal(out.view(np.uint32), ref.view(np.uint32)) and np.array_equal(status, ref_status)
+
+
 def test_integer_tanh_error_is_the_stated_one_over_every_code():
     """Against math.tanh independently, at every Q16 code of [-8.5, 8.5] (the function is odd, saturated
     beyond 8): the worst error equals the stated number, which is within the analytic budget: half an
