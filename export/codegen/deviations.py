@@ -123,15 +123,18 @@ def _ldrd_asm() -> dict[str, Any]:
         "tool": "review", "rule": "1.2", "category": "Advisory", "file": "rpod_qmlp.h",
         "pattern": r"__asm__",
         "where": "rpod_q_block_dsp, compiled only when RPOD_QMLP_DSP is 1 (Armv7E-M with the DSP extension, "
-                 "little-endian, RPOD_QMLP_PORTABLE not defined)",
+                 "little-endian), and rpod_q_block_v7m, only when RPOD_QMLP_V7M is 1 (Armv7-M without it); "
+                 "neither with RPOD_QMLP_PORTABLE defined",
         "reason": "GNU __asm__ (a language extension) for the dense block's inner loop: per input pair one LDM "
-                  "of the block's four weight words into r8-r11 and four SMLAD, one LDRD per two input pairs. "
-                  "GCC loads each weight word with its own LDR or splits LDRD when registers are short, and C "
-                  "cannot ask for an LDM (its register list fills in ascending register order); the loop is "
-                  "what brings the Cortex-M4F step from 23,821 to about 21,400 instructions. The sums are the "
-                  "same exact integers as the portable C's (every partial sum proven within int32), and rpod "
-                  "pil compares every call with the host build. Directive 4.3 is met: the assembly is isolated "
-                  "in that one function; every other target and any build with RPOD_QMLP_PORTABLE compiles "
+                  "of the block's four int16-pair weight words into r8-r11 and four SMLAD, one LDRD per two "
+                  "input pairs (DSP); per input one LDRSH, one LDM of four int32 weights, four MLA (Armv7-M). "
+                  "GCC loads each weight with its own LDR or LDRSH, or splits LDRD when registers are short, "
+                  "and C cannot ask for an LDM (its register list fills in ascending register order); the "
+                  "loops bring the shipped policy's step from 23,821 to about 20,900 instructions on "
+                  "Cortex-M4F and from 57,706 to about 36,200 on Cortex-M3. The sums are the same exact "
+                  "integers as the portable C's (every partial sum proven within int32), and rpod pil "
+                  "compares every call with the host build. Directive 4.3 is met: the assembly is isolated "
+                  "in those two functions; every other target and any build with RPOD_QMLP_PORTABLE compiles "
                   "plain C."}
 
 

@@ -321,9 +321,10 @@ def test_bit_identical_on_cortex_m(model, arm_inputs, target, tmp_path, require_
 
 
 def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_tool):
-    """Goals: <= 60,000 instructions per call on Cortex-M3 and <= 25,000 on Cortex-M4F (the paper's
-    130-88-60 network, here with random weights; the shipped policy in tests/test_pil.py); the DSP build
-    costs less than half its fallback."""
+    """Goals: <= 40,000 instructions per call on Cortex-M3 and <= 22,000 on Cortex-M4F and M7 (the paper's
+    130-88-60 network, here with random weights; the shipped policy in tests/sil/test_pil.py; the
+    load-multiple kernels give about 36,200 and 20,900, the kernels before them 57,700 and 23,800); the DSP
+    build costs less than half its portable fallback."""
     import qemu_arm
 
     require_tool("arm-none-eabi-gcc")
@@ -333,8 +334,9 @@ def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_
     m4 = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m4", "cortex-m4f")
     m4p = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m4p", "cortex-m4f-portable")
     assert len(m3) == len(m4) == len(m4p) == 3
-    assert max(m3) <= 60000
-    assert max(m4) <= 25000
+    m7 = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m7", "cortex-m7")
+    assert max(m3) <= 40000
+    assert max(m4) <= 22000 and max(m7) <= 22000
     assert max(m4) < 0.5 * min(m4p)
 
 

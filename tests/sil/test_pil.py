@@ -142,10 +142,11 @@ def pil_int16(apollo_c_dir, sc, tmp_path_factory):
             for t in ("cortex-m3", "cortex-m4f")}
 
 
-@pytest.mark.parametrize("target, goal", [("cortex-m3", 60_000), ("cortex-m4f", 25_000)])
+@pytest.mark.parametrize("target, goal", [("cortex-m3", 40_000), ("cortex-m4f", 22_000)])
 def test_pil_int16_docks_bit_identical_within_the_instruction_goal(pil_int16, target, goal):
     """Issue 11's PIL: the integer controller docks on the target exactly as in SIL, every call bit-identical
-    to the host build, within the instruction goal (Cortex-M3 60,000, under 1 ms at 72 MHz; M4F 25,000)."""
+    to the host build, within the instruction goal (Cortex-M3 40,000, M4F 22,000: the load-multiple kernels
+    give about 36,200 and 20,900)."""
     r = pil_int16[target]
     assert r["precision"] == "int16" and r["pass"], r["failed"]
     assert r["mismatches"] == 0 and r["checks"]["bit_identical"]
