@@ -109,6 +109,22 @@ def test_c_is_bit_identical_to_the_integer_model(model):
     assert set(status.tolist()) == {-1, 0, 1}
 
 
+def test_the_64_bit_input_shift_gives_the_same_bits_as_the_high_word(model, monkeypatch, tmp_path):
+    """The input map's two forms (rpod_q_affine): a model whose shifts are all >= 32 gets the high-word
+    form (the one every other test runs); the 64-bit shift, generated when some shift is below 32, forced on
+    the same model must give the integer model's bits too."""
+    assert np.all(model["q"].inp.S >= 32) and qcodegen.input_hi_word(model["q"])
+    assert "int32_t rpod_q_affine" in (model["dir"] / "rpod_qmlp.h").read_text()
+    monkeypatch.setattr(qcodegen, "input_hi_word", lambda q: False)
+    generate(model["onnx"], tmp_path / "c", precision="int16")
+    assert "int64_t rpod_q_affine" in (tmp_path / "c" / "rpod_qmlp.h").read_text()
+    x = np.concatenate([_samples(model, 4000, 21), _corners(model, 500, 22),
+                        _samples(model, 500, 23) * np.float32(40.0)])  # far outside: the clamp
+    out, status = CController(tmp_path / "c").run(x)
+    ref, ref_status = Q.run(model["q"], x)
+    assert np.array_equal(out.view(np.uint32), ref.view(np.uint32)) and np.array_equal(status, ref_status)
+
+
 def test_integer_tanh_error_is_the_stated_one_over_every_code():
     """Against math.tanh independently, at every Q16 code of [-8.5, 8.5] (the function is odd, saturated
     beyond 8): the worst error equals the stated number, which is within the analytic budget: half an
@@ -306,9 +322,10 @@ def test_bit_identical_on_cortex_m(model, arm_inputs, target, tmp_path, require_
 
 
 def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_tool):
-    """Goals: <= 60,000 instructions per call on Cortex-M3 and <= 25,000 on Cortex-M4F (the paper's
-    130-88-60 network, here with random weights; the shipped policy in tests/test_pil.py); the DSP build
-    costs less than half its fallback."""
+    """Goals: <= 40,000 instructions per call on Cortex-M3 and <= 22,000 on Cortex-M4F and M7 (the paper's
+    130-88-60 network, here with random weights; the shipped policy in tests/sil/test_pil.py; the
+    load-multiple kernels give about 36,200 and 20,900, the kernels before them 57,700 and 23,800); the DSP
+    build costs less than half its portable fallback."""
     import qemu_arm
 
     require_tool("arm-none-eabi-gcc")
@@ -318,8 +335,9 @@ def test_instructions_per_call_on_cortex_m(model, arm_inputs, tmp_path, require_
     m4 = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m4", "cortex-m4f")
     m4p = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m4p", "cortex-m4f-portable")
     assert len(m3) == len(m4) == len(m4p) == 3
-    assert max(m3) <= 60000
-    assert max(m4) <= 25000
+    m7 = qemu_arm.count_instructions(model["dir"], x, tmp_path / "m7", "cortex-m7")
+    assert max(m3) <= 40000
+    assert max(m4) <= 22000 and max(m7) <= 22000
     assert max(m4) < 0.5 * min(m4p)
 
 
