@@ -59,6 +59,8 @@ class TrainConfig:
     imitation_lr: float = key(1e-3, gt=0)       # Adam, cosine-annealed to 1/100 over the warm start
     imitation_beta: float = key(0.5, ge=0, le=1)  # the expert's share of the first mixed rollout, halved per iteration
     imitation_range_scale: float = key(1.2)     # the warm start's initial states: the training range widened by this
+    imitation_final_weight: float = key(0.0, ge=0)  # extra loss weight of the states within imitation_final_range_m
+    imitation_final_range_m: float = key(0.0, ge=0)  # port distance of the final approach (m)
     critic_warmup_updates: int = key(0, ge=0)   # PPO updates after the warm start that train only the critic
     checkpoint_every: int = key(5, gt=0)        # updates between checkpoints
     threads: int = key(2, gt=0)

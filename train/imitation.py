@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from rpod.dynamics.initial import sample_range
-from rpod.dynamics.plant import docked, saturate, step
+from rpod.dynamics.plant import docked, port_state, saturate, step
 from rpod.scenario.config import Scenario
 from rpod.train.networks import Actor
 from rpod.train.normalizer import RunningNormalizer
@@ -47,6 +47,8 @@ class ImitationPlan:
     lr: float               # Adam's rate at the start, cosine-annealed to lr / 100 over the whole warm start
     beta: float             # the expert's share of the first mixed rollout
     range_scale: float      # the training range widened by this for the warm start's initial states
+    final_weight: float = 0.0    # extra loss weight of the states whose port is within final_range_m
+    final_range_m: float = 0.0
 
 
 def _flip_hemisphere(x: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
@@ -76,15 +78,17 @@ class _Learner:
         a = self.actor(self.inputs(x)).numpy().astype(np.float64)
         return np.clip(a, -1.0, 1.0) * self.limit
 
-    def fit(self, z: torch.Tensor, target: torch.Tensor, gen: torch.Generator) -> float:
-        """`steps_per_fit` minibatch steps on (z, target); returns the mean squared error over all of it."""
+    def fit(self, z: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, gen: torch.Generator) -> float:
+        """`steps_per_fit` minibatch steps on (z, target) with per-state loss weights; returns the mean
+        squared error over all of it."""
         p = self.plan
         for _ in range(p.steps_per_fit):
             frac = self.fit_steps / self.total_fit_steps
             for group in self.opt.param_groups:
                 group["lr"] = p.lr * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * frac)))
             i = torch.randint(0, z.shape[0], (min(p.batch, z.shape[0]),), generator=gen)
-            loss = ((self.actor(z[i]) - target[i]) ** 2).mean()
+            err2 = (self.actor(z[i]) - target[i]) ** 2
+            loss = (err2.mean(-1) * weight[i]).mean() if p.final_weight > 0 else err2.mean()
             self.opt.zero_grad()
             loss.backward()
             self.opt.step()
@@ -116,6 +120,14 @@ def _fly(sc: Scenario, expert: Expert, learner: _Learner | None, beta: float, n:
     return np.concatenate(visited)
 
 
+def _loss_weights(states: np.ndarray, sc: Scenario, plan: ImitationPlan) -> torch.Tensor:
+    """1 per state, + final_weight where the port is within final_range_m of the target port: the final
+    approach sets the docking errors and is a small share of the states."""
+    r_p, _ = port_state(states, sc)
+    near = np.linalg.norm(r_p, axis=-1) < plan.final_range_m
+    return torch.as_tensor(1.0 + plan.final_weight * near, dtype=torch.float32)
+
+
 def warm_start(actor: Actor, norm: RunningNormalizer, sc: Scenario, expert: Expert, plan: ImitationPlan,
                seed: int, log: Callable[[str], None] | None = None) -> list[dict]:
     """DAgger the expert into `actor` (its mean network) and set `norm`; returns one record per iteration."""
@@ -127,14 +139,15 @@ def warm_start(actor: Actor, norm: RunningNormalizer, sc: Scenario, expert: Expe
     norm.count = torch.tensor(float(states.shape[0]) * (plan.iterations + 1), dtype=torch.float64)
     learner = _Learner(actor, norm, sc, plan)
     limit = learner.limit
-    z_all, y_all = [], []
+    z_all, y_all, w_all = [], [], []
     history = []
     t0 = time.perf_counter()
     for it in range(plan.iterations + 1):
         z_all.append(learner.inputs(states))
         y_all.append(torch.as_tensor(np.clip(expert(states) / limit, -1.0, 1.0), dtype=torch.float32))
+        w_all.append(_loss_weights(states, sc, plan))
         z, y = torch.cat(z_all), torch.cat(y_all)
-        mse = learner.fit(z, y, gen)
+        mse = learner.fit(z, y, torch.cat(w_all), gen)
         row = {"iteration": it, "samples": int(z.shape[0]), "mse": mse, "wall_time_s": time.perf_counter() - t0}
         history.append(row)
         if log is not None:

@@ -85,6 +85,9 @@ def test_model_card_results_are_the_policy_and_baseline_monte_carlo(small_policy
     run.mkdir()
     shutil.copyfile(small_policy, run / "policy.pt")
     (run / "history.json").write_text('[{"update": 1, "env_steps": 1536, "wall_time_s": 1.0, "episodes": 96}]')
+    (run / "imitation.json").write_text(json.dumps({"expert": "guidance", "iterations": [
+        {"iteration": 0, "samples": 100, "mse": 4e-3, "wall_time_s": 1.0},
+        {"iteration": 1, "samples": 250, "mse": 1e-4, "wall_time_s": 2.5}]}))
     info = model_card.write_model_card(run, tmp_path / "model")
     ctrl = TorchPolicyController(small_policy)
     base = BaselineController(ctrl.sc)
@@ -97,15 +100,10 @@ def test_model_card_results_are_the_policy_and_baseline_monte_carlo(small_policy
     assert info["machine"] == load_policy(small_policy).meta["machine"]  # the training machine, from the file
     card = (tmp_path / "model" / "MODEL_CARD.md").read_text()
     assert f"- Machine: {info['machine']};" in card and "| edge (128, 0) |" in card
-    assert "Warm start" not in card and "imitation" not in info  # this run had none
-    # a run with a warm start by imitation: the card says so, from the run's own record
-    (run / "imitation.json").write_text(json.dumps({"expert": "guidance", "iterations": [
-        {"iteration": 0, "samples": 100, "mse": 4e-3, "wall_time_s": 1.0},
-        {"iteration": 1, "samples": 250, "mse": 1e-4, "wall_time_s": 2.5}]}))
-    model_card.write_model_card(run, tmp_path / "model2")
-    card = (tmp_path / "model2" / "MODEL_CARD.md").read_text()
+    # the run's warm start by imitation, from its own record; a run without one says nothing of it
     assert "- Warm start: DAgger of the `guidance` controller into the actor, 1 iterations" in card
     assert "250 labelled states" in card and "rms 1.0 % of the actuator limits" in card
+    assert "Warm start" not in model_card.render_card({k: v for k, v in info.items() if k != "imitation"})
 
 
 def test_shipping_over_another_policy_keeps_it_in_the_history(small_policy, tmp_path, monkeypatch):
