@@ -1,6 +1,7 @@
-"""VNN-LIB properties (sil/vnnlib.py) and `rpod certify` end to end: the shipped Apollo properties are
-proved, a planted wrong weight turns the braking property into a refutation whose counterexample the
-generated C confirms, and the CLI writes certificate.json (listed in the manifest) or fails cleanly."""
+"""VNN-LIB properties (sil/vnnlib.py) and `rpod certify` end to end: the Apollo properties are proved on the
+former PPO policy and a planted wrong weight turns the braking property into a refutation whose
+counterexample the generated C confirms; the shipped policy refutes it off the states it flies; the CLI
+writes certificate.json (listed in the manifest) or fails cleanly."""
 
 from __future__ import annotations
 
@@ -60,10 +61,10 @@ def _braking(net):
     return vnnlib.load(PROPS / "apollo_dock_braking.vnnlib", net.n_in, net.n_out)
 
 
-def test_shipped_properties_are_proved_or_vacuous(apollo_c_dir):
-    """The braking property is proved; the envelope-limits one cannot be violated by any input (the model's
-    output clip bounds every command by its limit), and is reported as vacuous, not as a proof."""
-    onnx_path, c_dir = apollo_c_dir
+def test_the_properties_are_proved_or_vacuous_on_the_former_policy(former_c_dir):
+    """On the PPO-alone policy the braking property is proved; the envelope-limits one cannot be violated by
+    any input (the model's output clip bounds every command by its limit), and is reported as vacuous."""
+    onnx_path, c_dir = former_c_dir
     net = read_net(onnx_path)
     tn = TorchNet(net, torch.float64)
     with Runner(net, 1) as run:
@@ -73,8 +74,24 @@ def test_shipped_properties_are_proved_or_vacuous(apollo_c_dir):
             assert res["verdict"] == verdict, res
 
 
-def test_planted_wrong_weight_turns_a_proof_into_a_confirmed_counterexample(apollo_c_dir, tmp_path):
+def test_the_shipped_policy_brakes_beyond_the_property_off_the_states_it_flies(apollo_c_dir):
+    """The warm-started policy flies its final approach within millimetres and 1e-4 rad/s of the docked state;
+    over the property's wider box (0.15 m, 0.05 m/s across, 0.005 rad/s) it extrapolates to braking beyond
+    450 N: the certifier refutes the property with a counterexample the generated C confirms."""
     onnx_path, c_dir = apollo_c_dir
+    net = read_net(onnx_path)
+    spec = _braking(net)
+    with Runner(net, 1) as run:
+        res = _check_property(spec, net, run, TorchNet(net, torch.float64), c_dir, 512, 0, lambda s: None)
+    assert res["verdict"] == "refuted", res
+    cex = res["counterexample"]
+    lo, hi = spec.boxes[0]
+    assert np.all(np.array(cex["x"]) >= lo) and np.all(np.array(cex["x"]) <= hi)
+    assert cex["confirmed_by_C"] is True and cex["y_C"][0] <= -450.0
+
+
+def test_planted_wrong_weight_turns_a_proof_into_a_confirmed_counterexample(former_c_dir, tmp_path):
+    onnx_path, c_dir = former_c_dir
     net0 = read_net(onnx_path)
     with Runner(net0, 1) as run:
         before = _check_property(_braking(net0), net0, run, TorchNet(net0, torch.float64), c_dir, 512, 0,

@@ -49,10 +49,14 @@ def test_policy_was_trained_by_the_cards_command(sc):
     assert card["train_config"] == stored["meta"]["train_config"]
 
 
-def test_testing_range_1000_runs_dock_and_keep_every_constraint(ctrl, sc):
-    """Issue 12: 1000/1000 docked on the testing range (seed 2026), no collision, no path-constraint violation."""
-    res = simulate(ctrl, initial_states(sc, "test", 1000, 2026), sc, 250.0)
-    s = summarize(res, sc)
+@pytest.fixture(scope="module")
+def test_range(ctrl, sc):
+    return simulate(ctrl, initial_states(sc, "test", 1000, 2026), sc, 250.0)
+
+
+def test_testing_range_1000_runs_dock_and_keep_every_constraint(test_range, sc):
+    """1000/1000 docked on the testing range (seed 2026), no collision, no path-constraint violation."""
+    s = summarize(test_range, sc)
     assert s["docked"] == 1000 and s["collided"] == 0
     assert {k: v["runs_violated"] for k, v in s["constraints"].items()} == dict.fromkeys(NAMES, 0)
     assert s["constraint_violations"] == 0
@@ -63,11 +67,31 @@ def test_edge_cases_dock_and_keep_every_constraint(ctrl, sc):
     assert s["docked"] == 128 and s["collided"] == 0 and s["constraint_violations"] == 0
 
 
-# The wider training range (1000 runs, seed 2026). The goal is >= 995 docked; this policy docks 992 with 10
-# collisions (measured by the plant and the reference below, the README states it). The floor is that number,
-# judged by the reference, not read from the model card the same code wrote.
-TRAIN_RANGE_DOCKED_MEASURED = 992
+# The wider training range (1000 runs, seed 2026): the goal is >= 995 docked with no collision, judged by the
+# reference below, not read from the model card the same code wrote.
 TRAIN_RANGE_DOCKED_GOAL = 995
+
+
+def test_testing_range_beats_the_papers_table_on_every_row(test_range, sc):
+    """The paper's Monte Carlo table (its mean row), each quantity computed here from the flown states and
+    commands: expenditures as sum |u| dt per axis, the final errors at the docking step."""
+    from rpod.scenario.paper import MONTE_CARLO as PAPER
+
+    n = np.arange(1000)
+    k = test_range.lengths
+    u = np.nan_to_num(test_range.actions)
+    assert np.abs(u[..., 0:3]).sum((1, 2)).mean() * sc.dt <= PAPER["thrust_Ns"]["mean"]
+    assert np.abs(u[..., 3:6]).sum((1, 2)).mean() * sc.dt <= PAPER["torque_Nms"]["mean"]
+    assert k.mean() * sc.dt <= PAPER["time_s"]["mean"]
+    last = test_range.states[n, k]
+    rot = Rotation.from_quat(last[:, 6:10], scalar_first=True)
+    port = last[:, 0:3] + rot.apply(np.array(sc.port_body)) - np.array(sc.port_target)
+    port_v = last[:, 3:6] + rot.apply(np.cross(last[:, 10:13], np.array(sc.port_body)))
+    assert np.all(np.abs(port[:, 1:3]).mean(0) <= PAPER["cross_track_pos_err_m"]["mean"])
+    assert np.all(np.abs(port_v[:, 1:3]).mean(0) <= PAPER["cross_track_vel_err_m_s"]["mean"])
+    assert np.all(np.rad2deg(np.abs(last[:, 10:13])).mean(0) <= PAPER["final_rate_err_deg_s"]["mean"])
+    att = np.rad2deg((rot * Rotation.from_quat(sc.q_des, scalar_first=True).inv()).magnitude()).mean()
+    assert att <= PAPER["final_att_err_deg"]["mean"]
 
 
 @pytest.fixture(scope="module")
@@ -99,19 +123,13 @@ def test_training_range_docks_as_the_reference_judges(train_range, sc):
     last = train_range.states[np.arange(1000), train_range.lengths]
     assert np.array_equal(gates_ok_many(sc, last), [gates_ok(sc, x) for x in last])   # the two forms agree
     assert np.array_equal(docked, train_range.docked) and np.array_equal(collided, train_range.collided)
-    assert docked.sum() >= TRAIN_RANGE_DOCKED_MEASURED, f"docked {docked.sum()}/1000, collisions {collided.sum()}"
+    assert docked.sum() >= TRAIN_RANGE_DOCKED_GOAL and not collided.any(), \
+        f"docked {docked.sum()}/1000, collisions {collided.sum()}"
     # the runs that did not dock do not dock in the independent ODE solve either (the plant does not hide one)
     for i in np.flatnonzero(~docked)[:4]:
         n = int(train_range.lengths[i])
         x = train_range.states[i, 0].copy()
         assert not any(gates_ok(sc, x := ode_step(sc, x, train_range.actions[i, t], sc.dt)) for t in range(n)), i
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason=f"the goal is >= {TRAIN_RANGE_DOCKED_GOAL} docked; the shipped policy "
-                                       f"docks {TRAIN_RANGE_DOCKED_MEASURED} (strict: passing means update the floor)")
-def test_training_range_reaches_the_goal(train_range, sc):
-    assert _reference_outcomes(train_range, sc)[0].sum() >= TRAIN_RANGE_DOCKED_GOAL
 
 
 def test_saved_runs_replay_in_an_independent_ode_solve(ctrl, sc):
