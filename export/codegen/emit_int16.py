@@ -105,11 +105,12 @@ def _front_arrays(net: Q.RealNet, q: Q.QNet, tanh_base: list[int],
         _array("int16_t", "k_in_lo", [str(int(v)) for v in qi.lo_code],
                f"First-layer input clamp in Q{qi.fz} (the ONNX Clip, int16 saturation)", 8),
         _array("int16_t", "k_in_hi", [str(int(v)) for v in qi.hi_code], "... upper bounds", 8),
-        _array("int32_t", "k_tanh", [str(v) for pair in zip(tanh_base, tanh_slope) for v in pair],
-               f"tanh segments k = 0 .. {Q.TANH_SEGMENTS - 1}, two entries each: tanh(k / 64) in Q15 (rounded to "
-               f"nearest) times 2^{Q.TANH_SEG_BITS} plus the rounding constant to Q{q.fh}, then the difference "
-               f"to the next Q15 entry (the segment's slope)", 8),
     ]
+    if any(ql.act in ("tanh", "sigmoid") for ql in q.layers):
+        arrays.append(_array("int32_t", "k_tanh", [str(v) for pair in zip(tanh_base, tanh_slope) for v in pair],
+                             f"tanh segments k = 0 .. {Q.TANH_SEGMENTS - 1}, two entries each: tanh(k / 64) in Q15 "
+                             f"(rounded to nearest) times 2^{Q.TANH_SEG_BITS} plus the rounding constant to Q{q.fh}, "
+                             f"then the difference to the next Q15 entry (the segment's slope)", 8))
     return arrays, flip
 
 
@@ -129,22 +130,57 @@ def _layer_arrays(net: Q.RealNet, q: Q.QNet) -> tuple[list[str], list[dict[str, 
         arrays.append(_array("int32_t", f"k_l{j}_b", [str(int(v)) for v in ql.bq],
                              f"Dense {j} bias, int32 in Q(fx_in {ql.fx_in} + fw[o]); proven max |accumulator| "
                              f"{int(ql.acc_bound.max())} <= 2^31 - 1 for every input", 8))
-        what = "to the tanh input Q16" if ql.act == "tanh" else "to the output format"
+        what = "to the tanh input Q16" if ql.act in ("tanh", "sigmoid") else "to the output format"
         arrays.append(_array("uint8_t", f"k_l{j}_sh", [f"{int(v)}u" for v in ql.shift],
                              f"Dense {j} requantisation right shifts {what}", 16))
+        last = j == len(q.layers)
+        if ql.generic:
+            arrays += _act_arrays(net, ql, j, last)
         dst = "hb" if src == "ha" else "ha"
         layer_ctx.append({"index": j, "node": node, "n_in": ql.n_in, "n_out": ql.n_out, "act": ql.act,
                           "blocks": ql.n_out_pad // Q.BLOCK, "pairs": ql.n_in_pad // 2, "n_out_pad": ql.n_out_pad,
-                          "src": src, "dst": dst, "out_shift": Q.TANH_TABLE_FRAC - q.fh})
+                          "src": src, "dst": dst, "out_shift": Q.TANH_TABLE_FRAC - q.fh,
+                          "generic": ql.generic, "last": last, "n_act": ql.n_out if last else ql.n_out_pad,
+                          "leaky_a": ql.leaky_a, "leaky_s": ql.leaky_s, "frac": int(ql.out_frac[0])})
         src = dst
     return arrays, layer_ctx
 
 
+_ACT_NOTE = {"tanh": "tanh (table) in Q{f}", "sigmoid": "sigmoid = (1 + tanh(v / 2)) / 2 in Q{f}: 2^{h} + the "
+             "tanh code of the halved pre-activation (weights and bias halved, exactly)",
+             "relu": "relu in Q{f} (the clamp starts at 0)", "leaky_relu": "leaky relu in Q{f}",
+             "linear": "no activation, Q{f}"}
+
+
+def _act_arrays(net: Q.RealNet, ql: Q.QLayer, j: int, last: bool) -> list[str]:
+    """A generic layer's clamp codes (its activation's clip and the int16 or output range)."""
+    assert ql.lo_code is not None and ql.hi_code is not None
+    n = ql.n_out if last else ql.n_out_pad
+    f = int(ql.out_frac[0])
+    act = _ACT_NOTE[ql.act].format(f=f, h=f - 1)
+    clip = comment(net.nodes.get(f"clip{j}", ""))
+    rng = "output code range" if last else "int16"
+    return [
+        _array("int32_t", f"k_l{j}_lo", [str(int(v)) for v in ql.lo_code[:n]],
+               f"Dense {j} activation: {act}; clamp of its codes ({f'the clip {clip}, ' if clip else ''}{rng}), "
+               "lower bounds", 8),
+        _array("int32_t", f"k_l{j}_hi", [str(int(v)) for v in ql.hi_code[:n]], "... upper bounds", 8),
+    ]
+
+
 def _output_arrays(q: Q.QNet) -> tuple[list[str], np.ndarray]:
     """The output saturation and format arrays, and the output formats k_out_frac."""
-    last = q.layers[-1]
-    fo = last.out_frac[:last.n_out]
-    arrays = [
+    fo = q.final_frac
+    arrays = []
+    if q.out_A is not None and q.out_C is not None and q.out_S is not None:
+        arrays += [
+            _array("int32_t", "k_out_a", [str(int(v)) for v in q.out_A],
+                   "Output scale and shift (the ONNX elementwise ops after the last activation, composed exactly) "
+                   "as integers: Y = round((y * A + C) / 2^S), multiplier A ...", 4),
+            _array("int64_t", "k_out_c", [_i64(v) for v in q.out_C], "... offset C ...", 2),
+            _array("uint8_t", "k_out_s", [f"{int(v)}u" for v in q.out_S], "... and shift S", 13),
+        ]
+    arrays += [
         _array("int32_t", "k_out_lo", [str(int(v)) for v in q.out_lo_code],
                "Output saturation (the ONNX Clip times the output scale) in Q(k_out_frac[j]), rounded inward", 6),
         _array("int32_t", "k_out_hi", [str(int(v)) for v in q.out_hi_code], "... upper bounds", 6),
@@ -202,7 +238,9 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment,
     arrays += layer_arrays + out_arrays
     qi = q.inp
     buf_pairs = max([(net.n_in + 1) // 2] + [ql.n_out_pad // 2 for ql in q.layers[:-1]])
-    acc_len = q.layers[-1].n_out_pad  # the tanh layers write activations directly
+    # accumulators of the output layer and of every layer whose activation runs per element (the tanh
+    # layers without a clip write activations directly)
+    acc_len = max(ql.n_out_pad for ql in q.layers if ql.generic or ql is q.layers[-1])
     stack = 4 * net.n_in * 2 + 2 * 8 * ((buf_pairs + 1) // 2) + 4 * acc_len
     c = dict(ctx)
     c.update({
@@ -216,6 +254,12 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment,
             f"tanh input Q16; outputs Q(k_out_frac).", 96),
         "x_sat": Q.X_SAT, "clamp_bits": clamp_bits, "seg_bits": Q.TANH_SEG_BITS,
         "tanh_out_shift": Q.TANH_TABLE_FRAC - q.fh,
+        # which kernels this model's C uses (only those are emitted)
+        "uses": {"dense_tanh": any(ql.act == "tanh" and not ql.generic for ql in q.layers),
+                 "tanh_table": any(ql.act in ("tanh", "sigmoid") for ql in q.layers),
+                 "linear_out": not q.layers[-1].generic,
+                 **{act: any(ql.generic and ql.act == act for ql in q.layers) for act in Q.ACTIVATIONS}},
+        "out_affine": q.out_A is not None, "generic": any(ql.generic for ql in q.layers),
     })
     prefix = ctx["prefix"]
     files = {

@@ -220,3 +220,119 @@ class Analysis:
 def analyse(prog: Program, pad: int) -> Analysis:
     """Every analysis the emitter needs; pad: dense outputs are padded to a multiple of this."""
     return Analysis(finite=finite_values(prog), layers=layers(prog), plan=plan_buffers(prog, pad))
+
+
+# ---------------------------------------------------------------------------------------------
+# fixed point: folds exact in real arithmetic (the int16 backend's lowering runs them on a copy)
+
+
+def _exact_product(a: np.ndarray, b: np.ndarray, got: np.ndarray) -> bool:
+    """True if got == a * b (broadcast) exactly in real arithmetic: float64 products of float32 data are
+    exact; checked, not assumed (a factor already folded once may carry more bits)."""
+    from fractions import Fraction
+
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    return all(Fraction(float(x)) * Fraction(float(y)) == Fraction(float(z))
+               for x, y, z in zip(a.ravel(), b.ravel(), np.broadcast_to(got, a.shape).ravel()))
+
+
+def _exact_sum(a: np.ndarray, b: np.ndarray, got: np.ndarray) -> bool:
+    from fractions import Fraction
+
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    return all(Fraction(float(x)) + Fraction(float(y)) == Fraction(float(z))
+               for x, y, z in zip(a.ravel(), b.ravel(), np.broadcast_to(got, a.shape).ravel()))
+
+
+def _fold_arith_into_dense(d: Op, op: Op, n: int) -> bool:
+    """d's output then `op` (add/sub/mul/div by a constant of 1 or n values) as new weights and bias of d,
+    when every new number is exactly the real result; False (nothing changed) otherwise."""
+    assert d.weight is not None
+    first_is_ref = isinstance(op.args[0], Ref)
+    const = op.args[1] if first_is_ref else op.args[0]
+    assert isinstance(const, Const)
+    v = np.broadcast_to(np.asarray(const.array, np.float64).ravel(), (n,))
+    w = d.weight.astype(np.float64)
+    b = np.zeros(n) if d.bias is None else d.bias.astype(np.float64)
+    if op.kind == "mul" or (op.kind == "div" and first_is_ref and np.all(v != 0) and np.all(np.frexp(v)[0] == 0.5)):
+        s = v if op.kind == "mul" else 1.0 / v  # 1 / 2^k: exact
+        nw, nb = w * s[None, :], b * s
+        ok = _exact_product(w, s[None, :], nw) and _exact_product(b, s, nb)
+    elif op.kind in ("add", "sub"):
+        sign = -1.0 if (op.kind == "sub" and not first_is_ref) else 1.0  # c - y = -y + c
+        c = -v if (op.kind == "sub" and first_is_ref) else v
+        nw, nb = sign * w, sign * b + c
+        ok = _exact_sum(sign * b, c, nb)
+    else:
+        return False
+    if not ok or not (np.isfinite(nw).all() and np.isfinite(nb).all()):
+        return False
+    d.weight, d.bias = nw, nb
+    d.out = op.out
+    d.node = f"{d.node} + {op.node}"
+    d.op_type = f"{d.op_type}+{op.op_type}"
+    return True
+
+
+def _fold_dense_into_dense(d: Op, d2: Op) -> bool:
+    """Two dense ops without anything between (y = (x W1 + b1) W2 + b2) as one, when W2 has at most one
+    non-zero per column (a selection or scaling: the products are then single exact terms)."""
+    assert d.weight is not None and d2.weight is not None
+    w2 = d2.weight.astype(np.float64)
+    if np.any((w2 != 0).sum(0) > 1):
+        return False
+    w1 = d.weight.astype(np.float64)
+    b1 = np.zeros(w1.shape[1]) if d.bias is None else d.bias.astype(np.float64)
+    b2 = np.zeros(w2.shape[1]) if d2.bias is None else d2.bias.astype(np.float64)
+    rows = np.argmax(w2 != 0, axis=0)
+    s = w2[rows, np.arange(w2.shape[1])]
+    nw = w1[:, rows] * s[None, :]
+    nb0 = b1[rows] * s
+    nb = nb0 + b2
+    if not (_exact_product(w1[:, rows], s[None, :], nw) and _exact_product(b1[rows], s, nb0)
+            and _exact_sum(nb0, b2, nb)):
+        return False
+    d2.weight, d2.bias, d2.args = nw, nb, list(d.args)
+    d2.node = f"{d.node} + {d2.node}"
+    d2.op_type = f"{d.op_type}+{d2.op_type}"
+    return True
+
+
+def fold_for_fixed_point(prog: Program) -> Program:
+    """In place (run it on a copy): a square diagonal bias-free dense op becomes an elementwise multiply
+    (the pre-scale MatMul of some exporters); a constant add/sub/mul/div (power-of-two divisor) on a dense
+    output, and a second dense op whose matrix selects or scales single columns, fold into the dense op's
+    weights and bias. Each fold is done only where every new number equals the real result exactly, so
+    the folded network is the same function in real arithmetic; anything else is left as it is."""
+    for op in prog.ops:
+        w = op.weight
+        if op.kind == "dense" and op.bias is None and w is not None and w.shape[0] == w.shape[1] \
+                and not np.any(w - np.diag(np.diag(w))):
+            diag = np.diag(w).astype(np.float64).copy()
+            op.kind, op.args = "mul", [op.args[0], Const(diag, f"diagonal of {op.node}")]
+            op.weight = None
+            op.op_type = f"{op.op_type} (diagonal)"
+    changed = True
+    while changed:
+        changed = False
+        producer = {op.out: op for op in prog.ops}
+        uses = _uses(prog)
+        for k, op in enumerate(prog.ops):
+            refs = [a for a in op.args if isinstance(a, Ref)]
+            if len(refs) != 1 or op.kind not in ("add", "sub", "mul", "div", "dense"):
+                continue
+            d = producer.get(refs[0].vid)
+            if d is None or d.kind != "dense" or uses[d.out] != 1:
+                continue
+            n = prog.values[op.out].length
+            if op.kind == "dense":
+                done = _fold_dense_into_dense(d, op)
+            else:
+                consts = [a for a in op.args if isinstance(a, Const)]
+                done = len(consts) == 1 and consts[0].array.size in (1, n) and prog.values[d.out].length == n \
+                    and _fold_arith_into_dense(d, op, n)
+            if done:
+                prog.ops.remove(d if op.kind == "dense" else op)
+                changed = True
+                break
+    return prog

@@ -31,6 +31,7 @@ carry the rounding constant 2^(s - 1) in their bias, so `acc >> s`), arithmetic 
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,7 +40,7 @@ import numpy as np
 
 from rpod.certify import ops as intervals
 from rpod.export.codegen.ir import CodegenError, Const, Program, Ref
-from rpod.export.codegen.passes import main_path
+from rpod.export.codegen.passes import fold_for_fixed_point, main_path
 
 INT16_MAX = 32767
 ACC_MAX = 2**31 - 1          # 32-bit accumulator
@@ -101,11 +102,31 @@ class Front:
     flip_s: np.ndarray | None = None
 
 
+ACTIVATIONS = ("tanh", "sigmoid", "relu", "leaky_relu", "linear")
+
+
 @dataclass
 class Layer:
     w: np.ndarray  # [in, out] float64
     b: np.ndarray
-    act: str       # "tanh" | "linear"
+    act: str       # one of ACTIVATIONS
+    alpha: float = 0.0                # leaky_relu's negative slope (0 <= alpha <= 1)
+    lo: np.ndarray | None = None      # clip after the activation (Clip, Min, Max with constants), +-inf: none
+    hi: np.ndarray | None = None
+
+    def activate(self, h: np.ndarray) -> np.ndarray:
+        """The activation and its clip, in float64."""
+        if self.act == "tanh":
+            h = np.tanh(h)
+        elif self.act == "sigmoid":
+            h = 0.5 * (1.0 + np.tanh(0.5 * h))  # = 1 / (1 + exp(-h)), without overflow
+        elif self.act == "relu":
+            h = np.maximum(h, 0.0)
+        elif self.act == "leaky_relu":
+            h = np.where(h >= 0.0, h, self.alpha * h)
+        if self.lo is not None and self.hi is not None:
+            h = np.clip(h, self.lo, self.hi)
+        return h
 
 
 @dataclass
@@ -115,6 +136,8 @@ class RealNet:
     out_lo: np.ndarray  # output clip after folding the output scale (+-inf: none)
     out_hi: np.ndarray
     nodes: dict[str, str] = field(default_factory=dict)  # provenance for comments
+    out_a: np.ndarray | None = None  # output affine y * out_a + out_c after the last activation (None: none),
+    out_c: np.ndarray | None = None  # before the output clip out_lo .. out_hi
 
     @property
     def n_in(self) -> int:
@@ -136,9 +159,9 @@ class RealNet:
         """The network in float64 (real arithmetic up to ~1e-16 relative): x (n, n_in) -> (n, n_out)."""
         h = self.front_real(x)
         for layer in self.layers:
-            h = h @ layer.w + layer.b
-            if layer.act == "tanh":
-                h = np.tanh(h)
+            h = layer.activate(h @ layer.w + layer.b)
+        if self.out_a is not None and self.out_c is not None:
+            h = h * self.out_a + self.out_c
         return np.clip(h, self.out_lo, self.out_hi)
 
 
@@ -150,8 +173,9 @@ def _const_vec(a: Any, n: int, what: str) -> np.ndarray:
 
 def _refuse(op: Any, why: str) -> CodegenError:
     return CodegenError(f"--precision int16: op {op.op_type} at node {op.node!r} is not supported ({why}); "
-                        "supported: [flip] -> elementwise affine -> [clip] -> tanh dense layers -> linear "
-                        "dense -> [clip] -> [positive scale]")
+                        "supported: [flip] -> elementwise affine -> [clip] -> dense layers, each with tanh, "
+                        "sigmoid, relu, leaky_relu or none and a constant clip/min/max -> [elementwise "
+                        "scale and shift] -> [clip]")
 
 
 def _fold_front_arithmetic(front: Front, op: Any, src: tuple, n: int) -> None:
@@ -179,16 +203,16 @@ def _fold_front_arithmetic(front: Front, op: Any, src: tuple, n: int) -> None:
 
 
 def lower(prog: Program) -> RealNet:
-    """The IR as a RealNet, or CodegenError naming the first op outside the supported pattern."""
+    """The IR as a RealNet, or CodegenError naming the first op outside the supported pattern (on a copy
+    of prog with the exact folds of passes.fold_for_fixed_point done)."""
+    prog = fold_for_fixed_point(copy.deepcopy(prog))
     n = prog.n_in
     main = main_path(prog)
     sym: dict[int, tuple] = {0: ("x",)}
     front = Front(np.ones(n), np.zeros(n), np.full(n, -np.inf), np.full(n, np.inf))
     layers: list[Layer] = []
-    out_lo: np.ndarray | None = None
-    out_hi: np.ndarray | None = None
-    scale: np.ndarray | None = None
     nodes: dict[str, str] = {}
+    tail: dict[str, Any] = {}  # the last layer's output scale, shift and clip (_new_tail)
 
     for k, op in enumerate(prog.ops):
         refs = [a for a in op.args if isinstance(a, Ref)]
@@ -226,37 +250,121 @@ def lower(prog: Program) -> RealNet:
             front.clip_hi = np.minimum(front.clip_hi, float(op.attrs["hi"]))
             nodes["clip"] = op.node
             sym[op.out] = ("z",)
-        elif kind == "dense" and src is not None and (src[0] in ("x", "z") and not layers or src[0] == "h"):
-            if layers and layers[-1].act != "tanh":
-                raise _refuse(op, "two dense layers without tanh between them")
+        elif kind == "dense" and src is not None and (src[0] in ("x", "z") and not layers
+                                                    or src[0] in ("pre", "act") and src[1] == len(layers) - 1):
             assert op.weight is not None
             b = np.zeros(op.weight.shape[1]) if op.bias is None else op.bias.astype(np.float64)
             layers.append(Layer(op.weight.astype(np.float64), b, "linear"))
+            tail = _new_tail(op.weight.shape[1])
             nodes[f"layer{len(layers)}"] = op.node
             sym[op.out] = ("pre", len(layers) - 1)
-        elif kind == "tanh" and src is not None and src[0] == "pre" and src[1] == len(layers) - 1:
-            layers[-1].act = "tanh"
-            sym[op.out] = ("h",)
-        elif kind == "clip" and src is not None and src[0] == "pre" and scale is None and out_lo is None:
-            m = layers[-1].w.shape[1]
-            out_lo, out_hi = np.full(m, float(op.attrs["lo"])), np.full(m, float(op.attrs["hi"]))
-            nodes["out_clip"] = op.node
-            sym[op.out] = ("out",)
-        elif kind == "mul" and src is not None and src[0] in ("pre", "out") and scale is None:
-            m = layers[-1].w.shape[1]
-            v = _const_vec(op.args[1] if isinstance(op.args[0], Ref) else op.args[0], m, "the output scale")
-            if not np.all(v > 0.0):
-                raise _refuse(op, "the output scale must be positive")
-            scale = v
-            nodes["out_scale"] = op.node
-            sym[op.out] = ("out",)
+        elif kind in ACTIVATIONS and src is not None and src[0] == "pre" and src[1] == len(layers) - 1:
+            layers[-1].act = kind
+            if kind == "leaky_relu":
+                layers[-1].alpha = float(op.attrs["alpha"])
+                if not 0.0 <= layers[-1].alpha <= 1.0:
+                    raise _refuse(op, f"LeakyRelu alpha {layers[-1].alpha:g} outside [0, 1]")
+            nodes[f"act{len(layers)}"] = op.node
+            sym[op.out] = ("act", len(layers) - 1)
+        elif kind in ("clip", "min", "max") and src is not None and src[0] in ("pre", "act", "tail") \
+                and src[1] == len(layers) - 1:
+            lo, hi = _clip_bounds(op, layers[-1].w.shape[1])
+            if src[0] == "tail":
+                tail["lo"], tail["hi"] = np.maximum(tail["lo"], lo), np.minimum(tail["hi"], hi)
+                nodes["out_clip"] = op.node
+                sym[op.out] = ("out", src[1])
+            else:
+                L = layers[-1]
+                L.lo = lo if L.lo is None else np.maximum(L.lo, lo)
+                L.hi = hi if L.hi is None else np.minimum(L.hi, hi)
+                nodes[f"clip{len(layers)}"] = op.node
+                sym[op.out] = ("act", src[1])
+        elif kind in ("add", "sub", "mul", "div") and src is not None and src[0] in ("pre", "act", "tail") \
+                and src[1] == len(layers) - 1:
+            _compose_output_affine(tail, op, layers[-1].w.shape[1])
+            nodes["out_affine"] = nodes.get("out_affine", "") + (" + " if "out_affine" in nodes else "") + op.node
+            sym[op.out] = ("tail", src[1])
         else:
             raise _refuse(op, "outside the pattern")
-    if not layers or layers[-1].act != "linear" or sym.get(prog.output, ("?",))[0] not in ("pre", "out"):
-        raise CodegenError("--precision int16: the network must end in a linear dense layer "
-                           "(then an optional clip and a positive scale)")
-    lo, hi = _fold_output_scale(layers[-1], out_lo, out_hi, scale)
-    return RealNet(front, layers, lo, hi, nodes)
+    if not layers or sym.get(prog.output, ("?",))[0] not in ("pre", "act", "tail", "out"):
+        raise CodegenError("--precision int16: the network must end in a dense layer (then an optional "
+                           "activation, clip, elementwise scale and shift and clip)")
+    return _finish(RealNet(front, layers, np.array([]), np.array([]), nodes), tail)
+
+
+def _clip_bounds(op: Any, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Clip(lo, hi), Min(y, c) or Max(y, c) with constants as per-output bounds (+-inf: none)."""
+    lo, hi = np.full(m, -np.inf), np.full(m, np.inf)
+    if op.kind == "clip":
+        return np.full(m, float(op.attrs["lo"])), np.full(m, float(op.attrs["hi"]))
+    consts = [a for a in op.args if isinstance(a, Const)]
+    if len(consts) != 1 or len(op.args) != 2:
+        raise _refuse(op, f"{op.op_type} of two run-time values")
+    v = _const_vec(consts[0], m, f"the {op.op_type} bound")
+    if not np.isfinite(v).all():
+        raise _refuse(op, f"a non-finite {op.op_type} bound")
+    return (lo, v) if op.kind == "min" else (v, hi)
+
+
+def _compose_output_affine(tail: dict[str, Any], op: Any, m: int) -> None:
+    """y -> a y + c composed with one add/sub/mul/div by a constant, in exact rational arithmetic (each
+    composed coefficient must be a binary64 number: checked where the integers are made, _finish)."""
+    from fractions import Fraction
+
+    if np.isfinite(tail["lo"]).any() or np.isfinite(tail["hi"]).any():
+        raise _refuse(op, "arithmetic after the output clip")
+    first_is_ref = isinstance(op.args[0], Ref)
+    v = [Fraction(float(x)) for x in _const_vec(op.args[1] if first_is_ref else op.args[0], m,
+                                                  f"the {op.kind} operand")]
+    a, c = tail["a"], tail["c"]
+    if op.kind == "add":
+        tail["c"] = [ci + vi for ci, vi in zip(c, v)]
+    elif op.kind == "sub" and first_is_ref:
+        tail["c"] = [ci - vi for ci, vi in zip(c, v)]
+    elif op.kind == "sub":
+        tail["a"], tail["c"] = [-ai for ai in a], [vi - ci for ci, vi in zip(c, v)]
+    elif op.kind == "mul":
+        tail["a"], tail["c"] = [ai * vi for ai, vi in zip(a, v)], [ci * vi for ci, vi in zip(c, v)]
+    elif first_is_ref and all(vi != 0 for vi in v):
+        tail["a"], tail["c"] = [ai / vi for ai, vi in zip(a, v)], [ci / vi for ci, vi in zip(c, v)]
+    else:
+        raise _refuse(op, "division by the network's value or by zero")
+
+
+def _new_tail(m: int) -> dict[str, Any]:
+    from fractions import Fraction
+
+    return {"a": [Fraction(1)] * m, "c": [Fraction(0)] * m, "lo": np.full(m, -np.inf), "hi": np.full(m, np.inf)}
+
+
+def _finish(net: RealNet, tail: dict[str, Any]) -> RealNet:
+    """The output stage: the last layer's clip and the composed scale and shift. A linear last layer with a
+    clip and then a positive scale only is folded as before (clip(y) s = clip(y s, lo s, hi s)); any other
+    scale and shift stays an output affine map (net.out_a, out_c), computed in integers."""
+    from fractions import Fraction
+
+    last = net.layers[-1]
+    m = last.w.shape[1]
+    if not tail:
+        tail = _new_tail(m)
+    a = np.array([float(v) for v in tail["a"]])
+    c = np.array([float(v) for v in tail["c"]])
+    if any(Fraction(float(x)) != x for x in list(tail["a"]) + list(tail["c"])):
+        raise CodegenError("--precision int16: the output scale and shift do not compose exactly in binary64 "
+                           f"(node {net.nodes.get('out_affine', '?')!r})")
+    identity = bool(np.all(a == 1.0) and np.all(c == 0.0))
+    if last.act == "linear" and (identity or (np.all(a > 0) and np.all(c == 0) and not np.isfinite(tail["lo"]).any()
+                                              and not np.isfinite(tail["hi"]).any())):
+        lo = np.full(m, -np.inf) if last.lo is None else last.lo
+        hi = np.full(m, np.inf) if last.hi is None else last.hi
+        last.lo = last.hi = None
+        lo, hi = _fold_output_scale(last, lo, hi, None if identity else a)
+        net.out_lo, net.out_hi = np.maximum(lo, tail["lo"]), np.minimum(hi, tail["hi"])
+        return net
+    net.out_lo, net.out_hi = tail["lo"], tail["hi"]
+    if not identity:
+        net.out_a, net.out_c = a, c
+    return net
 
 
 def _fold_output_scale(last: Layer, out_lo: np.ndarray | None, out_hi: np.ndarray | None,
@@ -338,6 +446,17 @@ class QLayer:
     act: str
     out_frac: np.ndarray  # tanh: Q(fh) of the next layer (all equal); linear: fo per output
     acc_bound: np.ndarray  # proven max |accumulator| per channel, any input
+    # layers other than tanh-without-clip and a linear output (quantize_act_layer): the clamp of the codes
+    # (the activation's clip and the int16 / output range) and leaky_relu's slope alpha ~ leaky_a / 2^leaky_s
+    lo_code: np.ndarray | None = None
+    hi_code: np.ndarray | None = None
+    leaky_a: int = 0
+    leaky_s: int = 1
+
+    @property
+    def generic(self) -> bool:
+        """Computed as a plain dense layer (int32 accumulators) and then the activation per element."""
+        return self.lo_code is not None
 
 
 @dataclass
@@ -349,6 +468,16 @@ class QNet:
     fh: int
     env_lo_bits: np.ndarray | None  # float32 bit patterns of the envelope, as order keys
     env_hi_bits: np.ndarray | None
+    # output affine map (RealNet.out_a / out_c): Y = round_half_up((y A + C) / 2^S) in Q(out_frac), int64
+    out_A: np.ndarray | None = None
+    out_C: np.ndarray | None = None
+    out_S: np.ndarray | None = None
+    out_frac: np.ndarray | None = None  # the outputs' formats (None: the last layer's out_frac)
+
+    @property
+    def final_frac(self) -> np.ndarray:
+        last = self.layers[-1]
+        return last.out_frac[:last.n_out] if self.out_frac is None else self.out_frac
 
     @property
     def weight_bytes(self) -> int:
@@ -477,31 +606,138 @@ def float_keys(v: np.ndarray) -> np.ndarray:
 
 def quantize(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray, fh: int) -> QNet:
     inp, _, _ = _quant_input(net, env_lo, env_hi)
+    if fh > SIGMOID_MAX_FH and any(L.act == "sigmoid" for L in net.layers):
+        raise CodegenError(f"--precision int16: a sigmoid layer needs the hidden format Q{fh} + 1 <= Q15")
+    ranges = real_ranges(net, env_lo, env_hi)
     layers = []
     fx_in = inp.fz
     xmax = np.maximum(np.abs(inp.lo_code), np.abs(inp.hi_code))
     for li, layer in enumerate(net.layers):
-        if layer.act == "tanh":
+        last = li == len(net.layers) - 1
+        if layer.act == "tanh" and layer.lo is None and not last:
             q = _quant_layer(layer, fx_in, xmax, fh, None)
             fx_in = fh
             top = int(tanh_q(np.array([TANH_SAT]), fh)[0])
             xmax = np.full(q.n_out, top, dtype=np.int64)
-        else:
-            if li != len(net.layers) - 1:
-                raise CodegenError("--precision int16: only the last dense layer may be linear")
+        elif layer.act == "linear" and last and net.out_a is None:
             # output magnitude: the clip, else what the accumulator bound allows (computed at the largest scale)
             probe = _quant_layer(layer, fx_in, xmax, None, np.ones(layer.w.shape[1]))
             from_acc = probe.acc_bound[:probe.n_out] / 2.0 ** (fx_in + probe.fw[:probe.n_out].astype(np.float64))
             mag = np.minimum(np.maximum(np.abs(net.out_lo), np.abs(net.out_hi)), from_acc * (1 + 1e-9))
             q = _quant_layer(layer, fx_in, xmax, None, mag)
+        else:
+            q = quantize_act_layer(layer, fx_in, xmax, fh, ranges[li], OUT_MAX if last else INT16_MAX)
+            fx_in = int(q.out_frac[0])
+            assert q.lo_code is not None and q.hi_code is not None
+            xmax = np.maximum(np.abs(q.lo_code), np.abs(q.hi_code))
         layers.append(q)
     last = layers[-1]
-    fo = last.out_frac[:last.n_out]
-    lo_code = np.array([max(-OUT_MAX, _i(math.ceil(v * 2.0 ** int(f)))) if np.isfinite(v) else -OUT_MAX
-                        for v, f in zip(net.out_lo, fo)], dtype=np.int64)
-    hi_code = np.array([min(OUT_MAX, _i(math.floor(v * 2.0 ** int(f)))) if np.isfinite(v) else OUT_MAX
-                        for v, f in zip(net.out_hi, fo)], dtype=np.int64)
-    return QNet(inp, layers, lo_code, hi_code, fh, float_keys(env_lo), float_keys(env_hi))
+    qn = QNet(inp, layers, np.zeros(0, np.int64), np.zeros(0, np.int64), fh, float_keys(env_lo), float_keys(env_hi))
+    if net.out_a is not None and net.out_c is not None:
+        qn.out_A, qn.out_C, qn.out_S, qn.out_frac = _quant_output_affine(net, last, ranges[-1])
+    fo = qn.final_frac
+    qn.out_lo_code = np.array([max(-OUT_MAX, _i(math.ceil(v * 2.0 ** int(f)))) if np.isfinite(v) else -OUT_MAX
+                               for v, f in zip(net.out_lo, fo)], dtype=np.int64)
+    qn.out_hi_code = np.array([min(OUT_MAX, _i(math.floor(v * 2.0 ** int(f)))) if np.isfinite(v) else OUT_MAX
+                               for v, f in zip(net.out_hi, fo)], dtype=np.int64)
+    return qn
+
+
+SIGMOID_MAX_FH = 13  # sigmoid codes 2^fh + tanh code in Q(fh + 1): 1.0 = 2^(fh + 1) <= 2^14 fits int16
+
+
+def act_range(layer: Layer, plo: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The range of the layer's activation and clip over pre-activations [plo, phi] (all monotone here)."""
+    if layer.act == "linear":
+        lo, hi = plo.copy(), phi.copy()
+    else:
+        fn = intervals.ELEMENTWISE[layer.act]
+        lo, hi = fn.monotone_range({"alpha": layer.alpha}, plo, phi)
+        lo, hi = intervals.widen(lo, hi, 1.0, WIDEN_REL, WIDEN_ABS)
+    if layer.lo is not None and layer.hi is not None:
+        lo, hi = np.clip(lo, layer.lo, layer.hi), np.clip(hi, layer.lo, layer.hi)
+    return lo, hi
+
+
+def real_ranges(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+    """Per layer (pre_lo, pre_hi, out_lo, out_hi): interval bounds of the real network over the envelope."""
+    lo, hi = _front_interval(net.front, env_lo.astype(np.float64), env_hi.astype(np.float64))
+    out = []
+    for layer in net.layers:
+        plo, phi, _ = intervals.affine_interval(lo, hi, layer.w, layer.b, WIDEN_REL, WIDEN_ABS)
+        lo, hi = act_range(layer, plo, phi)
+        out.append((plo, phi, lo, hi))
+    return out
+
+
+def _clamp_codes(layer: Layer, n_pad: int, f: int, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """The codes' clamp in Q(f): the layer's clip rounded inward, within +-limit (relu: from 0)."""
+    n = layer.w.shape[1]
+    lo = np.full(n_pad, -limit, dtype=np.int64)
+    hi = np.full(n_pad, limit, dtype=np.int64)
+    if layer.lo is not None and layer.hi is not None:
+        for j in range(n):
+            if np.isfinite(layer.lo[j]):
+                lo[j] = max(-limit, min(limit, _i(math.ceil(layer.lo[j] * 2.0**f))))
+            if np.isfinite(layer.hi[j]):
+                hi[j] = min(limit, max(-limit, _i(math.floor(layer.hi[j] * 2.0**f))))
+    if layer.act in ("relu", "sigmoid"):
+        lo = np.maximum(lo, 0)
+    return lo, np.maximum(lo, hi)
+
+
+def quantize_act_layer(layer: Layer, fx_in: int, xmax: np.ndarray, fh: int, rng: tuple[np.ndarray, ...],
+                       limit: int) -> QLayer:
+    """A layer computed as dense (int32 accumulators) then its activation per element, clamped to its clip
+    and to +-limit codes: tanh and sigmoid through the tanh table (sigmoid(v) = (1 + tanh(v / 2)) / 2 with
+    the halving exact in the weights, codes 2^fh + tanh code in Q(fh + 1)); relu, leaky_relu and linear
+    requantised to one Q(fo) for all outputs, fo the largest that holds the real range (rng: real_ranges)."""
+    if layer.act in ("tanh", "sigmoid"):
+        half = 0.5 if layer.act == "sigmoid" else 1.0
+        q = _quant_layer(Layer(layer.w * half, layer.b * half, "tanh"), fx_in, xmax, fh, None)
+        q.act = layer.act
+        fo = fh + (1 if layer.act == "sigmoid" else 0)
+        q.out_frac = np.full(q.n_out_pad, fo, dtype=np.int64)
+        q.lo_code, q.hi_code = _clamp_codes(layer, q.n_out_pad, fo, min(limit, INT16_MAX))
+        return q
+    probe = _quant_layer(Layer(layer.w, layer.b, "linear"), fx_in, xmax, None, np.ones(layer.w.shape[1]))
+    mag = float(np.max(np.maximum(np.abs(rng[2]), np.abs(rng[3]))))
+    fo = min(int(np.min(fx_in + probe.fw - 1)), _floor_log2(limit / mag) if mag > 0 else MAX_FRAC, MAX_FRAC)
+    sh = fx_in + probe.fw - fo
+    bias = probe.bq - (np.int64(1) << (probe.shift - 1)) + (np.int64(1) << (sh - 1))
+    acc = np.abs(bias) + np.abs(probe.wq).T @ np.pad(xmax, (0, probe.n_in_pad - len(xmax)))
+    if np.any(acc > ACC_MAX):
+        raise CodegenError("--precision int16: no weight scale fits the 32-bit accumulator")
+    q = QLayer(probe.n_in, probe.n_out, probe.n_in_pad, probe.n_out_pad, fx_in, probe.fw, probe.wq, bias, sh,
+               layer.act, np.full(probe.n_out_pad, fo, dtype=np.int64), acc)
+    q.lo_code, q.hi_code = _clamp_codes(layer, q.n_out_pad, fo, limit)
+    if layer.act == "leaky_relu" and layer.alpha > 0.0:
+        q.leaky_s = 14 - _floor_log2(layer.alpha)  # alpha * 2^s in [2^14, 2^15)
+        q.leaky_a = int(round_away(np.array([layer.alpha * 2.0**q.leaky_s]))[0])
+    return q
+
+
+def _quant_output_affine(net: RealNet, last: QLayer, rng: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Y = round((y A + C) / 2^S) for the output map a y + c (y: the last layer's codes in Q(fy)): the
+    output format from the interval of a y + c, A with 30 significant bits."""
+    assert net.out_a is not None and net.out_c is not None
+    a, c = net.out_a, net.out_c
+    fy = last.out_frac[:last.n_out].astype(np.int64)
+    ymag = np.maximum(np.abs(rng[2]), np.abs(rng[3]))
+    mag = np.abs(a) * ymag + np.abs(c)
+    fo = np.array([min(MAX_FRAC, _floor_log2(OUT_MAX / v)) if v > 0 else 30 for v in mag], dtype=np.int64)
+    A, C, S = (np.zeros(len(a), dtype=np.int64) for _ in range(3))
+    for j in range(len(a)):
+        sj = 29 - _floor_log2(abs(a[j]) * 2.0 ** int(fo[j] - fy[j])) if a[j] != 0 else 1
+        if sj < 1 or sj > 61:
+            raise CodegenError(f"--precision int16: output {j}'s scale {a[j]:g} is out of range")
+        S[j] = sj
+        A[j] = round_away(np.array([a[j] * 2.0 ** int(fo[j] - fy[j] + sj)]))[0]
+        cv = c[j] * 2.0 ** int(fo[j] + sj)
+        if abs(cv) + abs(int(A[j])) * 2.0**24 + 2.0**sj >= INT64_BUDGET:
+            raise CodegenError(f"--precision int16: output {j}'s offset {c[j]:g} is out of the int64 budget")
+        C[j] = round_away(np.array([cv]))[0]
+    return A, C, S, fo
 
 
 # ---------------------------------------------------------------------------------------------
@@ -552,18 +788,38 @@ def run(q: QNet, x: np.ndarray, with_layers: bool = False) -> tuple[np.ndarray, 
         hp[:, :layer.n_in] = h[:, :layer.n_in]
         acc = hp @ layer.wq + layer.bq
         assert np.abs(acc).max(initial=0) <= ACC_MAX
-        if layer.act == "tanh":
+        if layer.generic:
+            h = act_codes(layer, acc, q.fh)
+        elif layer.act == "tanh":
             h = tanh_q(acc >> layer.shift, int(layer.out_frac[0]))
         else:
             h = (acc >> layer.shift)[:, :layer.n_out]
         trace.append(h)
+    h = h[:, :q.layers[-1].n_out]
+    if q.out_A is not None and q.out_C is not None and q.out_S is not None:
+        h = rshift_round(h * q.out_A + q.out_C, q.out_S)
     y = np.clip(h, q.out_lo_code, q.out_hi_code)
-    out = to_float(y, q.layers[-1].out_frac[:q.layers[-1].n_out])
+    out = to_float(y, q.final_frac)
     out[~finite] = 0.0
     status = np.where(~finite, STATUS_NONFINITE_INPUT, np.where(inside, STATUS_OK, STATUS_WARN)).astype(np.int32)
     if with_layers:
         return out, status, trace
     return out, status
+
+
+def act_codes(layer: QLayer, acc: np.ndarray, fh: int) -> np.ndarray:
+    """A generic layer's activation on its accumulators (the C's rpod_q_*1 kernels), clamped to its codes."""
+    z = acc >> layer.shift
+    if layer.act == "tanh":
+        y = tanh_q(z, fh)
+    elif layer.act == "sigmoid":
+        y = (1 << fh) + tanh_q(z, fh)
+    elif layer.act == "leaky_relu":
+        y = np.where(z < 0, (z * layer.leaky_a + (1 << (layer.leaky_s - 1))) >> layer.leaky_s, z)
+    else:  # relu (its clamp starts at 0) and linear
+        y = z
+    assert layer.lo_code is not None and layer.hi_code is not None
+    return np.clip(y, layer.lo_code, layer.hi_code)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -597,16 +853,19 @@ def certify(net: RealNet, q: QNet, env_lo: np.ndarray, env_hi: np.ndarray) -> di
     lo, hi = _front_interval(f, env_lo.astype(np.float64), env_hi.astype(np.float64))
     report = [{"stage": "input", "lo": lo.tolist(), "hi": hi.tolist(), "err": e.tolist()}]
     for layer, ql in zip(net.layers, q.layers):
-        plo, phi, _ = intervals.affine_interval(lo, hi, layer.w, layer.b, WIDEN_REL, WIDEN_ABS)
+        pre = _integer_pre(layer)  # the pre-activation the integers compute (sigmoid: halved)
+        plo, phi, _ = intervals.affine_interval(lo, hi, pre.w, pre.b, WIDEN_REL, WIDEN_ABS)
         n_in, n_out = layer.w.shape
         fw = ql.fw[:n_out].astype(np.float64)
-        dw = np.abs(ql.wq[:n_in, :n_out] * 2.0 ** (-fw) - layer.w)
+        dw = np.abs(ql.wq[:n_in, :n_out] * 2.0 ** (-fw) - pre.w)
         bias = ql.bq[:n_out] - (1 << (ql.shift[:n_out] - 1))  # without the rounding constant
-        db = np.abs(bias * 2.0 ** (-fw - ql.fx_in) - layer.b)
+        db = np.abs(bias * 2.0 ** (-fw - ql.fx_in) - pre.b)
         mx = np.maximum(np.abs(lo), np.abs(hi)) + e  # |integer input| (real units)
-        ep = e @ np.abs(layer.w) + mx @ dw + db
+        ep = e @ np.abs(pre.w) + mx @ dw + db
         ep = ep * (1 + WIDEN_REL) + WIDEN_ABS
-        if layer.act == "tanh":
+        if ql.generic:
+            e, lo, hi = act_error(layer, ql, q.fh, plo, phi, ep)
+        elif layer.act == "tanh":
             ep = ep + 2.0 ** (-Z_FRAC - 1)  # requantisation to Q16
             lip = TANH.slope_sup(plo - ep, phi + ep, WIDEN_REL, WIDEN_ABS)
             e = tanh_q_error(int(ql.out_frac[0])) + lip * ep
@@ -614,16 +873,87 @@ def certify(net: RealNet, q: QNet, env_lo: np.ndarray, env_hi: np.ndarray) -> di
             lo, hi = np.maximum(lo, TANH.image[0]), np.minimum(hi, TANH.image[1])
         else:
             fo = ql.out_frac[:n_out].astype(np.float64)
-            e = ep + 2.0 ** (-fo - 1)
-            for j in range(n_out):
-                for real, code in ((net.out_lo[j], q.out_lo_code[j]), (net.out_hi[j], q.out_hi_code[j])):
-                    if np.isfinite(real):
-                        e[j] = max(e[j], abs(code / 2.0 ** fo[j] - real))
+            e = clip_gap(ep + 2.0 ** (-fo - 1), plo, phi, (net.out_lo, net.out_hi),
+                         (q.out_lo_code * 2.0**-fo, q.out_hi_code * 2.0**-fo))
             lo, hi = CLIP.monotone_range({"lo": net.out_lo, "hi": net.out_hi}, plo, phi)
         report.append({"stage": f"dense {len(report)} ({layer.act})", "pre_lo": plo.tolist(), "pre_hi": phi.tolist(),
                        "err": e.tolist()})
+    if q.layers[-1].generic or q.out_A is not None:
+        e, lo, hi = output_stage_error(net, q, e, lo, hi)
+        report.append({"stage": "output", "err": e.tolist()})
     bound = e * (1 + 1e-9) + 1e-12
     return {"bound": bound, "flip_margin": flip_margin, "layers": report, "out_lo": lo, "out_hi": hi}
+
+
+def _integer_pre(layer: Layer) -> Layer:
+    """The pre-activation as the integers compute it: a sigmoid layer's weights and bias halved (exact),
+    for sigmoid(v) = (1 + tanh(v / 2)) / 2."""
+    return Layer(layer.w * 0.5, layer.b * 0.5, "tanh") if layer.act == "sigmoid" else layer
+
+
+def act_error(layer: Layer, ql: QLayer, fh: int, plo: np.ndarray, phi: np.ndarray,
+              ep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A generic layer's output error and real range from its pre-activation interval [plo, phi] and error
+    ep (real units, before the requantisation): tanh by its slope bound and the table's measured error;
+    sigmoid as half the tanh's error (its code map 2^fh + t is exact); relu and linear 1-Lipschitz plus
+    half an output code; leaky_relu max(1, alpha') e + |alpha' - alpha| max|negative input| + two half
+    codes (v, then alpha' v rounded); then the clamp: where the layer clips, its code's gap to the real
+    bound (the clamp moves the integer towards the clipped real value otherwise: never further)."""
+    n = layer.w.shape[1]
+    fo = ql.out_frac[:n].astype(np.float64)
+    if layer.act in ("tanh", "sigmoid"):
+        ep = ep + 2.0 ** (-Z_FRAC - 1)  # requantisation to Q16
+        lip = TANH.slope_sup(plo - ep, phi + ep, WIDEN_REL, WIDEN_ABS)
+        e = tanh_q_error(fh) + lip * ep
+        if layer.act == "sigmoid":
+            e = e * 0.5
+        plo, phi = plo * (2.0 if layer.act == "sigmoid" else 1.0), phi * (2.0 if layer.act == "sigmoid" else 1.0)
+    elif layer.act == "leaky_relu":
+        e1 = ep + 2.0 ** (-fo - 1)
+        a_int = ql.leaky_a / 2.0**ql.leaky_s
+        e = max(1.0, a_int) * e1 + abs(a_int - layer.alpha) * np.maximum(0.0, -plo + e1) + 2.0 ** (-fo - 1)
+    else:
+        e = ep + 2.0 ** (-fo - 1)
+    unclipped = Layer(layer.w, layer.b, layer.act, layer.alpha)
+    ulo, uhi = act_range(unclipped, plo, phi)
+    lo, hi = act_range(layer, plo, phi)
+    if layer.lo is not None and layer.hi is not None:
+        assert ql.lo_code is not None and ql.hi_code is not None
+        e = clip_gap(e, ulo, uhi, (layer.lo, layer.hi), (ql.lo_code[:n] * 2.0**-fo, ql.hi_code[:n] * 2.0**-fo))
+    e = e * (1 + WIDEN_REL) + WIDEN_ABS
+    return e, lo, hi
+
+
+def clip_gap(e: np.ndarray, lo: np.ndarray, hi: np.ndarray, real: tuple[np.ndarray, np.ndarray],
+             codes: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """|clamp(u^, codes) - clip(u, real)| for u in [lo, hi], |u^ - u| <= e: at most max(e, |code bound - real
+    bound|) where either clamp can act ([lo - e, hi + e] reaches the larger lower / smaller upper bound), e
+    elsewhere (neither acts); a real bound that is infinite never counts (its side is the code's range)."""
+    out = e.copy()
+    for r, c, reach in ((real[0], codes[0], lo - e <= np.maximum(real[0], codes[0])),
+                        (real[1], codes[1], hi + e >= np.minimum(real[1], codes[1]))):
+        gap = np.where(np.isfinite(r), np.abs(r - c), 0.0)
+        out = np.where(reach & np.isfinite(r), np.maximum(out, gap), out)
+    return out
+
+
+def output_stage_error(net: RealNet, q: QNet, e: np.ndarray, lo: np.ndarray,
+                       hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The output affine map Y = round((y A + C) / 2^S) against a y + c: |a'| e + |a' - a| max|y| + |c' - c|
+    + half an output code (a' = A 2^(fy - S - fo), c' = C 2^-(S + fo)), then the output clamp's gap."""
+    last = q.layers[-1]
+    fy = last.out_frac[:last.n_out].astype(np.float64)
+    fo = q.final_frac.astype(np.float64)
+    if q.out_A is not None and q.out_C is not None and q.out_S is not None:
+        assert net.out_a is not None and net.out_c is not None
+        a_int = q.out_A * 2.0 ** (fy - q.out_S - fo)
+        c_int = q.out_C * 2.0 ** (-q.out_S.astype(np.float64) - fo)
+        ymag = np.maximum(np.abs(lo), np.abs(hi))
+        e = np.abs(a_int) * e + np.abs(a_int - net.out_a) * ymag + np.abs(c_int - net.out_c) + 2.0 ** (-fo - 1)
+        lo, hi = intervals.scale_shift_interval(lo, hi, net.out_a, net.out_c, WIDEN_REL, WIDEN_ABS)
+    e = clip_gap(e, lo, hi, (net.out_lo, net.out_hi), (q.out_lo_code * 2.0**-fo, q.out_hi_code * 2.0**-fo))
+    lo, hi = np.clip(lo, net.out_lo, net.out_hi), np.clip(hi, net.out_lo, net.out_hi)
+    return e * (1 + WIDEN_REL) + WIDEN_ABS, lo, hi
 
 
 def choose(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray) -> tuple[QNet, dict[str, Any]]:
