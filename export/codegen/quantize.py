@@ -629,7 +629,7 @@ def quantize(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray, fh: int) -> Q
             q = quantize_act_layer(layer, fx_in, xmax, fh, ranges[li], OUT_MAX if last else INT16_MAX)
             fx_in = int(q.out_frac[0])
             assert q.lo_code is not None and q.hi_code is not None
-            xmax = np.maximum(np.abs(q.lo_code), np.abs(q.hi_code))
+            xmax = np.maximum(np.abs(q.lo_code), np.abs(q.hi_code))[:q.n_out]
         layers.append(q)
     last = layers[-1]
     qn = QNet(inp, layers, np.zeros(0, np.int64), np.zeros(0, np.int64), fh, float_keys(env_lo), float_keys(env_hi))

@@ -360,3 +360,54 @@ def load_step(so: Path, precision: str = "float") -> Callable[[np.ndarray], tupl
 
 def _n_out_of(so: Path) -> int:
     return int(json.loads((so.parent / "manifest.json").read_text())["c_api"]["n_out"])
+
+
+def act_mlp_model(layers: list[tuple], n_in: int, env_hi: list[float], seed: int = 0,
+                  front: list[tuple[str, list[float]]] | None = None,
+                  tail: list[tuple] | None = None) -> onnx.ModelProto:
+    """An MLP for the int16 backend's op coverage, with an envelope (+-env_hi) in its metadata.
+
+    layers: (n_out, onnx_op, op_attrs, post) per dense layer: onnx_op "" for none, else an activation
+    ("Relu", "LeakyRelu", "Sigmoid", "Tanh"); "MatMul" in op_attrs' key "dense" makes a bias-free MatMul
+    (default MatMul + Add); post: extra nodes after the activation, each ("Clip", lo, hi), ("Min", c) or
+    ("Max", c). front: ("Sub" | "Div" | "Mul" | "Add", vector) before the first layer, or ("Diag", vector)
+    for a diagonal pre-scale MatMul. tail: after the last layer, (op, constant) elementwise ops and clips."""
+    rng = np.random.default_rng(seed)
+    nodes: list[onnx.NodeProto] = []
+    inits: list[onnx.TensorProto] = []
+    h = "x"
+
+    def add(op: str, ins: list[str], name: str, **attrs) -> str:
+        nodes.append(helper.make_node(op, ins, [name], name=name, **attrs))
+        return name
+
+    def const(name: str, v) -> str:
+        inits.append(_init(name, np.asarray(v, np.float32)))
+        return name
+
+    for k, (op, v) in enumerate(front or []):
+        if op == "Diag":
+            h = add("MatMul", [h, const(f"pre{k}", np.diag(v))], f"prescale{k}")
+        else:
+            h = add(op, [h, const(f"f{k}", v)], f"front{k}")
+    a = n_in
+    for k, (b, act, attrs, post) in enumerate(layers):
+        attrs = dict(attrs)
+        w = const(f"W{k}", rng.normal(0, 1.2 / np.sqrt(a), (a, b)))
+        h = add("MatMul", [h, w], f"fc{k}/MatMul")
+        if attrs.pop("dense", "MatMul+Add") != "MatMul":
+            h = add("Add", [h, const(f"b{k}", rng.normal(0, 0.3, b))], f"fc{k}/Add")
+        if act:
+            h = add(act, [h], f"fc{k}/{act}", **attrs)
+        for j, p in enumerate(post):
+            if p[0] == "Clip":
+                h = add("Clip", [h, const(f"lo{k}_{j}", p[1]), const(f"hi{k}_{j}", p[2])], f"fc{k}/clip{j}")
+            else:
+                h = add(p[0], [h, const(f"c{k}_{j}", p[1])], f"fc{k}/{p[0].lower()}{j}")
+        a = b
+    for j, (op, *v) in enumerate(tail or []):
+        ins = [h] + [const(f"t{j}_{i}", x) for i, x in enumerate(v)]
+        h = add(op, ins, f"tail{j}/{op}")
+    nodes.append(helper.make_node("Identity", [h], ["y"], name="out"))
+    meta = {"rpod.envelope": json.dumps({"lo": [-v for v in env_hi], "hi": list(env_hi)})}
+    return _model(nodes, inits, n_in, a, meta)
