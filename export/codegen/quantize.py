@@ -258,6 +258,8 @@ def lower(prog: Program) -> RealNet:
             tail = _new_tail(op.weight.shape[1])
             nodes[f"layer{len(layers)}"] = op.node
             sym[op.out] = ("pre", len(layers) - 1)
+        elif kind == "dense" and src is not None and src[0] in ("tail", "out"):
+            raise _refuse(op, "a dense layer after elementwise arithmetic on an activation")
         elif kind in ACTIVATIONS and src is not None and src[0] == "pre" and src[1] == len(layers) - 1:
             layers[-1].act = kind
             if kind == "leaky_relu":
@@ -279,7 +281,7 @@ def lower(prog: Program) -> RealNet:
                 L.hi = hi if L.hi is None else np.minimum(L.hi, hi)
                 nodes[f"clip{len(layers)}"] = op.node
                 sym[op.out] = ("act", src[1])
-        elif kind in ("add", "sub", "mul", "div") and src is not None and src[0] in ("pre", "act", "tail") \
+        elif kind in ("add", "sub", "mul", "div") and src is not None and src[0] in ("pre", "act", "tail", "out") \
                 and src[1] == len(layers) - 1:
             _compose_output_affine(tail, op, layers[-1].w.shape[1])
             nodes["out_affine"] = nodes.get("out_affine", "") + (" + " if "out_affine" in nodes else "") + op.node
@@ -853,7 +855,7 @@ def certify(net: RealNet, q: QNet, env_lo: np.ndarray, env_hi: np.ndarray) -> di
     lo, hi = _front_interval(f, env_lo.astype(np.float64), env_hi.astype(np.float64))
     report = [{"stage": "input", "lo": lo.tolist(), "hi": hi.tolist(), "err": e.tolist()}]
     for layer, ql in zip(net.layers, q.layers):
-        pre = _integer_pre(layer)  # the pre-activation the integers compute (sigmoid: halved)
+        pre = integer_pre(layer)  # the pre-activation the integers compute (sigmoid: halved)
         plo, phi, _ = intervals.affine_interval(lo, hi, pre.w, pre.b, WIDEN_REL, WIDEN_ABS)
         n_in, n_out = layer.w.shape
         fw = ql.fw[:n_out].astype(np.float64)
@@ -885,7 +887,7 @@ def certify(net: RealNet, q: QNet, env_lo: np.ndarray, env_hi: np.ndarray) -> di
     return {"bound": bound, "flip_margin": flip_margin, "layers": report, "out_lo": lo, "out_hi": hi}
 
 
-def _integer_pre(layer: Layer) -> Layer:
+def integer_pre(layer: Layer) -> Layer:
     """The pre-activation as the integers compute it: a sigmoid layer's weights and bias halved (exact),
     for sigmoid(v) = (1 + tanh(v / 2)) / 2."""
     return Layer(layer.w * 0.5, layer.b * 0.5, "tanh") if layer.act == "sigmoid" else layer
@@ -896,8 +898,8 @@ def act_error(layer: Layer, ql: QLayer, fh: int, plo: np.ndarray, phi: np.ndarra
     """A generic layer's output error and real range from its pre-activation interval [plo, phi] and error
     ep (real units, before the requantisation): tanh by its slope bound and the table's measured error;
     sigmoid as half the tanh's error (its code map 2^fh + t is exact); relu and linear 1-Lipschitz plus
-    half an output code; leaky_relu max(1, alpha') e + |alpha' - alpha| max|negative input| + two half
-    codes (v, then alpha' v rounded); then the clamp: where the layer clips, its code's gap to the real
+    half an output code; leaky_relu (0 <= alpha' = a / 2^s <= 1) max(e1, alpha' e1 + |alpha' - alpha|
+    max|negative pre-activation|) + half a code, e1 = e + half a code (v, then alpha' v rounded); then the clamp: where the layer clips, its code's gap to the real
     bound (the clamp moves the integer towards the clipped real value otherwise: never further)."""
     n = layer.w.shape[1]
     fo = ql.out_frac[:n].astype(np.float64)
@@ -911,7 +913,8 @@ def act_error(layer: Layer, ql: QLayer, fh: int, plo: np.ndarray, phi: np.ndarra
     elif layer.act == "leaky_relu":
         e1 = ep + 2.0 ** (-fo - 1)
         a_int = ql.leaky_a / 2.0**ql.leaky_s
-        e = max(1.0, a_int) * e1 + abs(a_int - layer.alpha) * np.maximum(0.0, -plo + e1) + 2.0 ** (-fo - 1)
+        # u, v >= 0: e1; u < 0 <= v: <= e1; both < 0: a' e1 + |a' - a| |u| + a half code; v < 0 <= u: e1 + half
+        e = np.maximum(e1, a_int * e1 + abs(a_int - layer.alpha) * np.maximum(0.0, -plo)) + 2.0 ** (-fo - 1)
     else:
         e = ep + 2.0 ** (-fo - 1)
     unclipped = Layer(layer.w, layer.b, layer.act, layer.alpha)

@@ -270,11 +270,15 @@ def test_strict_flags_no_undefined_symbols_and_no_float_arithmetic(model, requir
 
 
 def test_refuses_unsupported_graphs_and_a_model_without_envelope(tmp_path):
-    with pytest.raises(CodegenError, match="--precision int16: op .* is not supported"):
-        generate(save(relu_sigmoid_model(), tmp_path / "r.onnx"), tmp_path / "r", precision="int16")
+    bad = relu_sigmoid_model()
+    bad.graph.node[2].op_type, bad.graph.node[2].name = "Abs", "act0_abs"  # a hidden |x|: not an MLP op
+    with pytest.raises(CodegenError, match="--precision int16: op Abs at node 'act0_abs' is not supported"):
+        generate(save(bad, tmp_path / "r.onnx"), tmp_path / "r", precision="int16")
+    with pytest.raises(CodegenError, match="needs the validated input envelope"):
+        generate(save(relu_sigmoid_model(), tmp_path / "s.onnx"), tmp_path / "s", precision="int16")
     with pytest.raises(CodegenError, match="needs the validated input envelope"):
         generate(save(policy_model(metadata=False), tmp_path / "n.onnx"), tmp_path / "n", precision="int16")
-    assert not (tmp_path / "r").exists() and not (tmp_path / "n").exists()
+    assert not (tmp_path / "r").exists() and not (tmp_path / "n").exists() and not (tmp_path / "s").exists()
     r = subprocess.run([str(ROOT / ".venv" / "bin" / "rpod"), "codegen", str(tmp_path / "n.onnx"), "--out",
                         str(tmp_path / "n"), "--precision", "int16"], capture_output=True, text=True)
     assert r.returncode != 0 and "envelope" in r.stderr and "Traceback" not in r.stderr
