@@ -433,12 +433,26 @@ def cmd_pil(args: argparse.Namespace) -> dict:
 
     if args.runs <= 0:
         raise InputError(f"--runs must be positive, got {args.runs}")
-    sc = load_scenario(args.config)
-    c_record = check_unmodified(args.c_dir, args.allow_modified_c)
-    scenario_record = check_scenario(scenario_hash_of("c", args.c_dir), sc, args.c_dir, args.allow_scenario_mismatch)
+    if args.open_loop is not None and (args.open_loop < 16 or args.rta):
+        raise InputError(f"--open-loop needs at least 16 inputs and no --rta (got {args.open_loop})")
     targets = list(dict.fromkeys(args.target or ["cortex-m7"]))
     say = None if args.quiet else (lambda s: print(s, flush=True))
-    if args.rta:
+    c_record = check_unmodified(args.c_dir, args.allow_modified_c)
+    sc, scenario_record = None, None
+    if args.open_loop is None:
+        sc = load_scenario(args.config)
+        scenario_record = check_scenario(scenario_hash_of("c", args.c_dir), sc, args.c_dir,
+                                         args.allow_scenario_mismatch)
+    if args.open_loop is not None:  # any controller: inputs of its envelope box, no plant
+        from rpod.sil.pil.runner import open_loop_vectors
+
+        vectors = open_loop_vectors(args.c_dir, args.open_loop, args.seed)
+        results = [run_pil(args.c_dir, t, seed=args.seed, vectors=vectors, log=say) for t in targets]
+        for r in results:
+            print("\n".join(summary_lines(r)))
+        table = table_markdown(results)
+    elif args.rta:
+        assert sc is not None  # loaded above: not --open-loop
         from rpod.sil.pil import with_rta as pil_rta
         from rpod.sil.pil.targets import PilError
 
@@ -744,6 +758,9 @@ def _add_pil_command(sub: Any) -> None:
                    help="scenario the policy flies (default: the shipped configs/apollo.toml)")
     p.add_argument("--rta", action="store_true",
                    help="fly policy + run-time assurance (<prefix>_rta_step; a directory from `rpod codegen --rta`)")
+    p.add_argument("--open-loop", type=int, metavar="N",
+                   help="no docking runs: N inputs of the C's envelope box (inside, faces, corners, outside; [-1, 1] "
+                        "per input without one) and non-finite ones, for any controller (e.g. a foreign model)")
     _add_allow(p)
     _add_build_dir(p)
     _add_common(p)

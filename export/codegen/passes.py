@@ -317,7 +317,7 @@ def fold_for_fixed_point(prog: Program) -> Program:
         changed = False
         producer = {op.out: op for op in prog.ops}
         uses = _uses(prog)
-        for k, op in enumerate(prog.ops):
+        for op in prog.ops:
             refs = [a for a in op.args if isinstance(a, Ref)]
             if len(refs) != 1 or op.kind not in ("add", "sub", "mul", "div", "dense"):
                 continue

@@ -633,10 +633,9 @@ def quantize(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray, fh: int) -> Q
             assert q.lo_code is not None and q.hi_code is not None
             xmax = np.maximum(np.abs(q.lo_code), np.abs(q.hi_code))[:q.n_out]
         layers.append(q)
-    last = layers[-1]
     qn = QNet(inp, layers, np.zeros(0, np.int64), np.zeros(0, np.int64), fh, float_keys(env_lo), float_keys(env_hi))
     if net.out_a is not None and net.out_c is not None:
-        qn.out_A, qn.out_C, qn.out_S, qn.out_frac = _quant_output_affine(net, last, ranges[-1])
+        qn.out_A, qn.out_C, qn.out_S, qn.out_frac = _quant_output_affine(net, layers[-1], ranges[-1])
     fo = qn.final_frac
     qn.out_lo_code = np.array([max(-OUT_MAX, _i(math.ceil(v * 2.0 ** int(f)))) if np.isfinite(v) else -OUT_MAX
                                for v, f in zip(net.out_lo, fo)], dtype=np.int64)
@@ -664,7 +663,7 @@ def act_range(layer: Layer, plo: np.ndarray, phi: np.ndarray) -> tuple[np.ndarra
 def real_ranges(net: RealNet, env_lo: np.ndarray, env_hi: np.ndarray) -> list[tuple[np.ndarray, ...]]:
     """Per layer (pre_lo, pre_hi, out_lo, out_hi): interval bounds of the real network over the envelope."""
     lo, hi = _front_interval(net.front, env_lo.astype(np.float64), env_hi.astype(np.float64))
-    out = []
+    out: list[tuple[np.ndarray, ...]] = []
     for layer in net.layers:
         plo, phi, _ = intervals.affine_interval(lo, hi, layer.w, layer.b, WIDEN_REL, WIDEN_ABS)
         lo, hi = act_range(layer, plo, phi)
@@ -899,8 +898,9 @@ def act_error(layer: Layer, ql: QLayer, fh: int, plo: np.ndarray, phi: np.ndarra
     ep (real units, before the requantisation): tanh by its slope bound and the table's measured error;
     sigmoid as half the tanh's error (its code map 2^fh + t is exact); relu and linear 1-Lipschitz plus
     half an output code; leaky_relu (0 <= alpha' = a / 2^s <= 1) max(e1, alpha' e1 + |alpha' - alpha|
-    max|negative pre-activation|) + half a code, e1 = e + half a code (v, then alpha' v rounded); then the clamp: where the layer clips, its code's gap to the real
-    bound (the clamp moves the integer towards the clipped real value otherwise: never further)."""
+    max|negative pre-activation|) + half a code, e1 = e + half a code (v, then alpha' v rounded); then the
+    clamp: where the layer clips, its code's gap to the real bound (the clamp moves the integer towards the
+    clipped real value otherwise: never further)."""
     n = layer.w.shape[1]
     fo = ql.out_frac[:n].astype(np.float64)
     if layer.act in ("tanh", "sigmoid"):

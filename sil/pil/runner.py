@@ -224,6 +224,25 @@ def probe_states(sc: Scenario, seed: int) -> np.ndarray:
     return np.concatenate([x, wild, flipped, bad])
 
 
+def open_loop_vectors(c_dir: str | os.PathLike, n: int, seed: int) -> np.ndarray:
+    """`rpod pil --open-loop N`: n inputs of the C directory's envelope box (rpod.export.box_samples: inside,
+    on its faces, at its corners, outside; [-1, 1] per input without an envelope), then NaN, +-Inf and
+    +-FLT_MAX in the first input (the status paths), in the controller's precision."""
+    from rpod.export.box_samples import box_samples
+
+    try:
+        info = inspect_dir(c_dir)
+    except CBuildError as exc:
+        raise PilError(str(exc)) from None
+    env = info.envelope
+    lo = np.asarray(env["lo"], np.float64) if env else -np.ones(info.n_in)
+    hi = np.asarray(env["hi"], np.float64) if env else np.ones(info.n_in)
+    x = np.concatenate(list(box_samples(lo, hi, n, seed).values()))
+    bad = np.repeat(((lo + hi) / 2)[None], 5, axis=0)
+    bad[:, 0] = [np.nan, np.inf, -np.inf, 3.4028235e38, -3.4028235e38]
+    return np.concatenate([x, bad])
+
+
 def count_summary(v: np.ndarray) -> dict:
     v = np.asarray(v, dtype=np.float64)
     if v.size == 0:
