@@ -53,6 +53,13 @@ class IntLayer:
     act: str              # "tanh" (to Q16, then the integer tanh) | "linear" (to Q(out_frac))
     f_in: int             # the input codes' format Q(f_in)
     out_frac: np.ndarray  # linear: the output codes' format per output; tanh: Z_FRAC
+    # a layer computed per element (any other than a tanh hidden layer without a clip and a linear output
+    # layer): its activation's codes clamped to [lo_code, hi_code]; "sigmoid" is 2^fh + the tanh code of the
+    # halved pre-activation in Q(fh + 1); "leaky_relu" takes v < 0 to round_half_up(v leaky_a / 2^leaky_s)
+    lo_code: np.ndarray | None = None
+    hi_code: np.ndarray | None = None
+    leaky_a: int = 0
+    leaky_s: int = 1
 
 
 @dataclass
@@ -74,19 +81,27 @@ class IntModel:
     tanh_seg_bits: int      # Q16 codes per segment: 2^tanh_seg_bits
     tanh_frac: int
     fh: int                 # the integer tanh's output format Q(fh)
+    # output affine map Y = round_half_up((y out_A + out_C) / 2^out_S) in Q(out_frac) (None: none)
+    out_A: np.ndarray | None = None
+    out_C: np.ndarray | None = None
+    out_S: np.ndarray | None = None
+    out_frac: np.ndarray | None = None
     _seg_err: np.ndarray | None = field(default=None, repr=False)
     _range: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def from_data(cls, d: dict[str, Any]) -> IntModel:
         arr = lambda v: np.asarray(v, dtype=np.int64)  # noqa: E731
+        opt = lambda L, k: None if L.get(k) is None else arr(L[k])  # noqa: E731
         layers = [IntLayer(arr(L["wq"]), arr(L["bq"]), arr(L["shift"]), str(L["act"]), int(L["f_in"]),
-                           arr(L["out_frac"])) for L in d["layers"]]
+                           arr(L["out_frac"]), opt(L, "lo_code"), opt(L, "hi_code"), int(L.get("leaky_a", 0)),
+                           int(L.get("leaky_s", 1))) for L in d["layers"]]
         return cls(arr(d["fx"]), int(d["x_sat"]), None if d.get("flip_w") is None else arr(d["flip_w"]),
                    None if d.get("flip_neg") is None else np.asarray(d["flip_neg"], dtype=bool),
                    arr(d["A"]), arr(d["C"]), arr(d["S"]), int(d["fz"]), arr(d["lo_code"]), arr(d["hi_code"]),
                    layers, arr(d["out_lo_code"]), arr(d["out_hi_code"]), arr(d["tanh_table"]),
-                   int(d["tanh_seg_bits"]), int(d["tanh_frac"]), int(d["fh"]))
+                   int(d["tanh_seg_bits"]), int(d["tanh_frac"]), int(d["fh"]), opt(d, "out_A"), opt(d, "out_C"),
+                   opt(d, "out_S"), opt(d, "out_frac"))
 
     @property
     def tanh_sat(self) -> int:
@@ -133,10 +148,40 @@ def run(m: IntModel, x: np.ndarray) -> np.ndarray:
         hp = np.zeros((len(h), L.wq.shape[0]), dtype=np.int64)
         hp[:, :h.shape[1]] = h[:, :L.wq.shape[0]]
         acc = hp @ L.wq + L.bq
-        h = m.tanh_codes(acc >> L.shift) if L.act == "tanh" else acc >> L.shift
+        if L.lo_code is not None:
+            h = act_codes(m, L, acc)
+        else:
+            h = m.tanh_codes(acc >> L.shift) if L.act == "tanh" else acc >> L.shift
     n_out = len(m.out_lo_code)
-    y = np.clip(h[:, :n_out], m.out_lo_code, m.out_hi_code)
-    return y * 2.0 ** (-m.layers[-1].out_frac[:n_out].astype(np.float64))
+    h = h[:, :n_out]
+    if m.out_A is not None and m.out_C is not None and m.out_S is not None:
+        t = h * m.out_A + m.out_C
+        h = (t >> m.out_S) + ((t >> (m.out_S - 1)) & 1)
+    y = np.clip(h, m.out_lo_code, m.out_hi_code)
+    return y * 2.0 ** (-final_frac(m))
+
+
+def final_frac(m: IntModel) -> np.ndarray:
+    """The output codes' formats (the output affine map's, else the last layer's)."""
+    n_out = len(m.out_lo_code)
+    return (m.out_frac if m.out_frac is not None else m.layers[-1].out_frac[:n_out]).astype(np.float64)
+
+
+def act_codes(m: IntModel, L: IntLayer, acc: np.ndarray) -> np.ndarray:
+    """A per-element layer's activation on its accumulators, clamped to its codes (see IntLayer)."""
+    z = acc >> L.shift
+    if L.act == "tanh":
+        y = m.tanh_codes(z)
+    elif L.act == "sigmoid":
+        y = (1 << m.fh) + m.tanh_codes(z)
+    elif L.act == "leaky_relu":
+        y = np.where(z < 0, (z * L.leaky_a + (1 << (L.leaky_s - 1))) >> L.leaky_s, z)
+    elif L.act in ("relu", "linear"):
+        y = z
+    else:
+        raise CertifyError(f"int16 certification: unknown integer activation {L.act!r}")
+    assert L.lo_code is not None and L.hi_code is not None
+    return np.clip(y, L.lo_code, L.hi_code)
 
 
 def _flip_components(m: IntModel) -> np.ndarray:
@@ -160,6 +205,8 @@ def check_accumulators(m: IntModel) -> list[int]:
         worst.append(max(acc))
         top = int(np.max(np.abs(m.tanh_codes(np.array([-2**40, 2**40])))))
         xmax = np.full(L.wq.shape[1], top if L.act == "tanh" else 0, dtype=object)
+        if L.lo_code is not None and L.hi_code is not None:
+            xmax = np.maximum(np.abs(L.lo_code), np.abs(L.hi_code)).astype(object)
     return worst
 
 
@@ -361,7 +408,10 @@ def case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) ->
     """Bound on |integer output - real output| [B, n_out] on boxes [lo, hi] [B, n_in] for one comparison
     case (its chain and the chain's layer bounds bl, as from bounds.chain_bounds), by affine forms of the
     real values and of the integer's errors over the box's inputs and fresh symbols (certify/zonotope)."""
-    p = plan(chain, m)
+    try:
+        p = plan(chain, m)
+    except CertifyError:  # not rpod's own shape: the general MLP rules (a refusal names what does not match)
+        return general_case_bound(chain, m, lo, hi, bl)
     pair = _front_pair(chain, p, m, lo, hi, bl)
     for k, (di, ti) in enumerate(zip(p.dense, p.tanh)):
         L, Lc = m.layers[k], chain.layers[di]
@@ -437,3 +487,188 @@ def bound_over_box(net, model: IntModel, lo: np.ndarray, hi: np.ndarray, limits:
     point = _analyse(net, model, centre[None], centre[None]).extra["int16_err"][0]
     return {"bound": err.max(0), "whole_box": whole, "sub_boxes": int(len(res.lo)), "at_a_point": point,
             "point": centre}
+
+
+# ------------------------------------------------------------------------------------------ general MLPs
+# Any other shape the int16 backend accepts (rpod's own is `plan` above): the input normalisation merged
+# by the bound engine into the first affine layer (or kept, before a clip), then per integer layer an
+# affine, its activation (tanh, sigmoid, relu, leaky_relu or none on the output layer) and any clips, then
+# the output affine map (a diagonal affine of the chain) and clips. A linear hidden layer (merged with the
+# next by the bound engine) is refused.
+@dataclass
+class GeneralStep:
+    dense: int                       # chain index of the affine
+    act: int | None                  # chain index of the activation
+    clip: int | None                 # chain index of the last clip after it (their bounds intersected)
+    clip_lo: np.ndarray
+    clip_hi: np.ndarray
+
+
+def _chain_clips(L, k: int, n: int) -> tuple[int, int | None, np.ndarray, np.ndarray]:
+    """The clip layers from chain index k on: (next index, last clip's index, intersected bounds)."""
+    lo, hi, last = np.full(n, -np.inf), np.full(n, np.inf), None
+    while k < len(L) and L[k].kind == "elem" and (L[k].attrs or {}).get("fn") in ("clip", "clipv"):
+        at = elem_attrs(L[k])
+        lo = np.maximum(lo, np.broadcast_to(np.asarray(at["lo"], dtype=np.float64), (n,)))
+        hi = np.minimum(hi, np.broadcast_to(np.asarray(at["hi"], dtype=np.float64), (n,)))
+        last, k = k, k + 1
+    return k, last, lo, hi
+
+
+def general_plan(chain: Chain, m: IntModel) -> tuple[Plan | None, list[GeneralStep], int | None, GeneralStep]:
+    """(front: the separate normalisation and its clip, or None where it is merged into the first affine;
+    the integer layers' chain steps; the chain index of the output affine (None: none); the output clips)."""
+    L = chain.layers
+    if m.flip_w is not None:
+        raise CertifyError("int16 certification: a hemisphere flip needs rpod's own network shape")
+    k, front = 0, None
+    if len(L) > 1 and L[0].kind == "affine" and _is_diag(affine_parts(L[0])[0]) \
+            and (L[1].attrs or {}).get("fn") in ("clip", "clipv"):
+        front = Plan(0, 1, [], [], (np.zeros(0), np.zeros(0)), np.zeros(0))
+        k = 2
+    steps = []
+    for j, IL in enumerate(m.layers):
+        if k >= len(L) or L[k].kind != "affine":
+            raise CertifyError(f"int16 certification: the network has no affine layer for integer layer {j + 1}")
+        if IL.act == "linear" and j < len(m.layers) - 1:
+            raise CertifyError("int16 certification: a linear hidden layer (merged with the next by the bound "
+                               "engine) is not supported")
+        dense, n = k, affine_parts(L[k])[0].shape[0]
+        k, act = k + 1, None
+        if IL.act != "linear":
+            if k >= len(L) or (L[k].attrs or {}).get("fn") != IL.act:
+                raise CertifyError(f"int16 certification: integer layer {j + 1} is {IL.act}, the network's is not")
+            act, k = k, k + 1
+        k, clip, lo, hi = _chain_clips(L, k, n)
+        steps.append(GeneralStep(dense, act, clip, lo, hi))
+    out_affine = None
+    n = len(m.out_lo_code)
+    if k < len(L) and L[k].kind == "affine" and _is_diag(affine_parts(L[k])[0]):
+        out_affine, k = k, k + 1
+    k, clip, lo, hi = _chain_clips(L, k, n)
+    if k != len(L) or (out_affine is not None) != (m.out_A is not None):
+        raise CertifyError("int16 certification: the network's layers do not match the integer controller's "
+                           "(output scale and shift or clips)")
+    return front, steps, out_affine, GeneralStep(-1, None, clip, lo, hi)
+
+
+def _merged_front_pair(m: IntModel, lo: np.ndarray, hi: np.ndarray) -> Z.Pair:
+    """The first affine's input taken as x itself, the integer's error as z^ - x: the integer normalisation
+    (s A^ - 1) x + C^ + fresh(the input code's and the requantisation's roundings), affine in the inputs."""
+    fx = m.fx.astype(np.float64)
+    a_int = m.A * 2.0 ** (fx - m.S - m.fz)
+    c_int = m.C * 2.0 ** (-m.S.astype(np.float64) - m.fz)
+    if np.any(np.maximum(np.abs(lo), np.abs(hi)) * 2.0 ** fx + 0.5 >= m.x_sat):
+        raise CertifyError("int16 certification: the box reaches beyond the input codes' range (saturation)")
+    B, n = lo.shape
+    x = Z.box_form(lo, hi)
+    e = x.scale(np.broadcast_to(a_int - 1.0, (B, n)), np.broadcast_to(c_int, (B, n)))
+    rnd = (np.abs(a_int) * 2.0 ** (-fx - 1) + 2.0 ** (-m.fz - 1)) * (1 + MARGIN_REL)
+    pair = Z.Pair(x, e).with_fresh_error(np.broadcast_to(rnd, (B, n)).copy())
+    zl, zh = pair.int_range()
+    if np.any(zl * 2.0**m.fz <= m.lo_code) or np.any(zh * 2.0**m.fz >= m.hi_code):
+        raise CertifyError("int16 certification: the first layer's input clamp can act on the box (no clip "
+                           "in the network there)")
+    return pair
+
+
+def _piecewise_pair(pair: Z.Pair, bounds, alpha: float, L: IntLayer) -> Z.Pair:
+    """relu (alpha 0) / leaky relu f of both: the real one by its chord over [l, u] (f(t) - lam t has its
+    extremes at l, u and 0); the error by the mean value theorem, slope in [alpha, 1] over the hull of the
+    real and integer pre-activations; plus, where the integer can be negative, leaky relu's own rounding of
+    alpha' v (|alpha' - alpha| |v| + half a code; relu's clamp at 0 is exact on codes)."""
+    pair = pair.aligned()
+    al, ah = pair.a.range()
+    lo_, hi_ = np.maximum(al, bounds[0]), np.minimum(ah, bounds[1])
+    lo_, hi_ = np.minimum(lo_, hi_), np.maximum(lo_, hi_)
+    E = pair.e.mag()
+    il, ih = pair.int_range()
+    il, ih = np.maximum(il, lo_ - E), np.minimum(ih, hi_ + E)
+    f = lambda t: np.where(t < 0, alpha * t, t)  # noqa: E731
+    width = hi_ - lo_
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.where(width > 0, (f(hi_) - f(lo_)) / np.where(width > 0, width, 1.0), np.where(lo_ >= 0, 1.0, alpha))
+    cand = [f(lo_) - lam * lo_, f(hi_) - lam * hi_, np.where((lo_ < 0) & (hi_ > 0), 0.0, f(lo_) - lam * lo_)]
+    dmin, dmax = np.minimum.reduce(cand), np.maximum.reduce(cand)
+    tol = 1e-15 * (1.0 + np.maximum(np.abs(lo_), np.abs(hi_)))
+    a = Z.fresh(pair.a.scale(lam, (dmin + dmax) / 2), ((dmax - dmin) / 2 + tol) * (1 + 1e-12))
+    gl, gh = np.minimum(lo_, il), np.maximum(hi_, ih)
+    s_lo = np.where(gh < 0, alpha, np.where(gl >= 0, 1.0, min(alpha, 1.0)))
+    s_hi = np.where(gh < 0, alpha, np.where(gl >= 0, 1.0, max(alpha, 1.0)))
+    e = pair.e.scale((s_lo + s_hi) / 2)
+    own = 0.0
+    if L.act == "leaky_relu":
+        fo = L.out_frac[:E.shape[1]].astype(np.float64)
+        a_int = L.leaky_a / 2.0**L.leaky_s
+        own = np.where(il < 0, abs(a_int - alpha) * np.maximum(0.0, -il) + 2.0 ** (-fo - 1), 0.0)
+    rad = ((s_hi - s_lo) / 2 * E + own) * (1 + 1e-12) + MARGIN_REL * E
+    return Z.Pair(a, e.width(a.G.shape[2])).with_fresh_error(rad)
+
+
+def _activation_pair(chain: Chain, m: IntModel, L: IntLayer, step: GeneralStep, pair: Z.Pair, bl) -> Z.Pair:
+    """The integer layer's activation (after its dense pair) and its clamp, against the chain's."""
+    if L.act in ("tanh", "sigmoid"):
+        pb = bl[step.dense]
+        if L.act == "sigmoid":  # the integers compute tanh(v / 2): the pair is of v / 2 (exact halving)
+            pb = (pb[0] / 2, pb[1] / 2)
+        pair = _tanh_pair(m, pair, pb)
+        if L.act == "sigmoid":  # (1 + tanh) / 2: the codes 2^fh + t in Q(fh + 1) are exact
+            pair = Z.Pair(pair.a.scale(np.full_like(pair.a.c, 0.5), 0.5), pair.e.scale(np.full_like(pair.e.c, 0.5)))
+    elif L.act in ("relu", "leaky_relu"):
+        assert step.act is not None
+        alpha = float(elem_attrs(chain.layers[step.act]).get("alpha", 0.0)) if L.act == "leaky_relu" else 0.0
+        pair = _piecewise_pair(pair, bl[step.dense], alpha, L)
+    assert L.lo_code is not None and L.hi_code is not None
+    n = step.clip_lo.shape[0]
+    fo = L.out_frac[:n].astype(np.float64)
+    codes = (L.lo_code[:n] * 2.0**-fo, L.hi_code[:n] * 2.0**-fo)
+    real = (step.clip_lo, step.clip_hi)
+    if L.act in ("relu", "sigmoid"):  # both >= 0 by construction: a clamp at 0 (and a clip below it) never acts
+        off = (L.lo_code[:n] == 0) & (step.clip_lo <= 0)
+        codes, real = (np.where(off, -np.inf, codes[0]), codes[1]), (np.where(off, -np.inf, real[0]), real[1])
+    last = step.clip if step.clip is not None else (step.act if step.act is not None else step.dense)
+    with np.errstate(invalid="ignore"):  # the gap of an absent bound pair (-inf - -inf) is never used
+        return _clamped(pair, bl[last], real, codes)
+
+
+def general_case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray, bl) -> np.ndarray:
+    """case_bound for the general shapes (general_plan): |integer output - real output| [B, n_out]."""
+    front, steps, out_affine, out = general_plan(chain, m)
+    pair = _front_pair(chain, front, m, lo, hi, bl) if front is not None else _merged_front_pair(m, lo, hi)
+    for j, (L, st) in enumerate(zip(m.layers, steps)):
+        M, c = affine_parts(chain.layers[st.dense])
+        last = j == len(m.layers) - 1
+        if L.lo_code is None and last:  # a linear output layer as rpod's own: its clips are the output's
+            pair = _dense_pair(M, c, L, pair)
+            out = GeneralStep(-1, None, None, np.maximum(out.clip_lo, st.clip_lo), np.minimum(out.clip_hi, st.clip_hi))
+            break
+        if L.act == "sigmoid":
+            M, c = M / 2, c / 2
+        Lq = IntLayer(L.wq, L.bq, L.shift, "tanh" if L.act == "sigmoid" else L.act, L.f_in, L.out_frac)
+        pair = _dense_pair(M, c, Lq, pair)
+        if L.lo_code is not None:
+            pair = _activation_pair(chain, m, L, st, pair, bl)
+        else:  # a tanh hidden layer without a clip
+            pair = _tanh_pair(m, pair, bl[st.dense])
+    fo = final_frac(m)
+    if out_affine is not None:
+        assert m.out_A is not None and m.out_C is not None and m.out_S is not None
+        Md, cd = affine_parts(chain.layers[out_affine])
+        d = np.diag(Md)
+        fy = m.layers[-1].out_frac[:len(fo)].astype(np.float64)
+        a_int = m.out_A * 2.0 ** (fy - m.out_S - fo)
+        c_int = m.out_C * 2.0 ** (-m.out_S.astype(np.float64) - fo)
+        pair = pair.aligned()
+        B = pair.a.c.shape[0]
+        a = pair.a.scale(np.broadcast_to(d, (B, d.size)), cd)
+        e = pair.a.scale(np.broadcast_to(a_int - d, (B, d.size)), c_int - cd) + pair.e.scale(
+            np.broadcast_to(a_int, (B, d.size)))
+        pair = Z.Pair(a, e).with_fresh_error(np.broadcast_to(2.0 ** (-fo - 1) * (1 + MARGIN_REL), (B, d.size)).copy())
+    al, ah = pair.a.range()
+    st = steps[-1]
+    pre = out_affine if out_affine is not None else (st.dense if st.act is None else st.act)
+    if out_affine is not None or st.clip is None:  # the value before the output clips: the engine's bounds too
+        al, ah = np.maximum(al, bl[pre][0]), np.minimum(ah, bl[pre][1])
+    codes = (m.out_lo_code * 2.0**-fo, m.out_hi_code * 2.0**-fo)
+    err = _clamp_err(pair.e.mag(), np.minimum(al, ah), np.maximum(al, ah), (out.clip_lo, out.clip_hi), codes)
+    return np.where(np.isnan(err), np.inf, err)

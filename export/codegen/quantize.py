@@ -989,8 +989,14 @@ def integer_model_data(q: QNet) -> dict[str, Any]:
         "A": qi.A.tolist(), "C": qi.C.tolist(), "S": qi.S.tolist(),
         "lo_code": qi.lo_code.tolist(), "hi_code": qi.hi_code.tolist(),
         "layers": [{"wq": L.wq.tolist(), "bq": L.bq.tolist(), "shift": L.shift.tolist(), "act": L.act,
-                    "f_in": int(L.fx_in), "out_frac": L.out_frac.tolist()} for L in q.layers],
+                    "f_in": int(L.fx_in), "out_frac": L.out_frac.tolist(),
+                    **({} if not L.generic or L.lo_code is None or L.hi_code is None else {
+                        "lo_code": L.lo_code.tolist(), "hi_code": L.hi_code.tolist(),
+                        "leaky_a": int(L.leaky_a), "leaky_s": int(L.leaky_s)})} for L in q.layers],
         "out_lo_code": q.out_lo_code.tolist(), "out_hi_code": q.out_hi_code.tolist(),
+        **({} if q.out_A is None or q.out_C is None or q.out_S is None else {
+            "out_A": q.out_A.tolist(), "out_C": q.out_C.tolist(), "out_S": q.out_S.tolist(),
+            "out_frac": q.final_frac.tolist()}),
         "tanh_table": TANH_TABLE.tolist(), "tanh_seg_bits": TANH_SEG_BITS, "tanh_frac": TANH_TABLE_FRAC,
         "fh": int(q.fh),
     }
