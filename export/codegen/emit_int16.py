@@ -25,6 +25,17 @@ CERT_METHOD = ("interval bound propagation over the envelope (export/bounds.py) 
                "tanh' bounded per unit on its interval; float64 evaluation widened outward")
 
 
+ACT_ERROR_MODELS = {
+    "tanh": "the table's exhaustively measured error + tanh' bounded on the pre-activation's interval x its error",
+    "sigmoid": "(1 + tanh(v / 2)) / 2 on codes (2^fh + tanh code, exact): half the tanh rule's error",
+    "relu": "1-Lipschitz, exact on codes (the clamp at 0): the pre-activation's error + half an output code",
+    "leaky_relu": "max(e1, alpha' e1 + |alpha' - alpha| max|negative pre-activation|) + half a code, "
+                  "e1 = the pre-activation's error + half a code (alpha' = a / 2^s)",
+    "linear": "the pre-activation's error + half an output code",
+    "clip": "on codes, rounded inward: the gap to the real bound where the clip can act",
+}
+
+
 def _block_comment(text: str, indent: str = "") -> list[str]:
     """text as a C block comment wrapped at 100 columns."""
     rows = textwrap.wrap(text, 100 - len(indent) - 3)
@@ -217,6 +228,14 @@ def _fixed_point_table(io: IOInfo, q: Q.QNet, cert: dict[str, Any], fo: np.ndarr
         "method": CERT_METHOD,
         "layer_error_bounds": [float(np.max(L["err"])) for L in cert["layers"]],
     }
+    if any(ql.generic for ql in q.layers) or q.out_A is not None:  # beyond rpod's own network shape
+        fixed["layers"] = [{"activation": ql.act, "computed": "per element" if ql.generic else "dense_tanh kernel"
+                            if ql.act == "tanh" else "linear output", "output_format": int(ql.out_frac[0])}
+                           for ql in q.layers]
+        fixed["activation_error_models"] = ACT_ERROR_MODELS
+        if q.out_A is not None:
+            fixed["output_affine"] = ("Y = round_half_up((y A + C) / 2^S): |a'| e + |a' - a| max|y| + |c' - c| "
+                                      "+ half a code")
     return fixed
 
 
@@ -247,7 +266,8 @@ def render(prog: Program, io: IOInfo, env: jinja2.Environment,
         "arrays": arrays, "flip": flip, "fz": qi.fz, "layers": layer_ctx, "buf_pairs": buf_pairs, "acc_len": acc_len,
         "stack_bytes": stack, "buf_quads": (buf_pairs + 1) // 2, "weight_bytes": q.weight_bytes,
         "affine_note": f"Normalisation and clip ({comment(net.nodes.get('affine', ''))}, "
-                       f"{comment(net.nodes.get('clip', ''))})",
+                       f"{comment(net.nodes.get('clip', ''))})" if net.nodes.get("affine") or net.nodes.get("clip")
+                       else "Input stage (the model has no normalisation or clip here: A, C, S only scale)",
         "formats_note": textwrap.wrap(
             f"Formats: Q(f) means code = value * 2^f. Inputs int32 Q(k_in_fx); first layer input int16 "
             f"Q{qi.fz}; hidden activations int16 Q{q.fh}; weights int16 Q(fw) per output channel; accumulators int32; "

@@ -355,3 +355,57 @@ def test_a_min_of_two_run_time_values_is_refused(tmp_path):
     g.node.insert(len(g.node) - 1, mn)
     g.node[-1].input[0] = "mn"
     _refused(model, tmp_path, r"op Min at node 'self_min' is not supported \(Min of two run-time values\)")
+
+
+# ------------------------------------------------------------------------------------------ rpod certify
+@pytest.mark.parametrize("name", ["mixed", "sigmoid", "arch", "ppo", "sac"])
+def test_rpod_certify_bounds_the_general_shapes(models, name, tmp_path):
+    """`rpod certify` (certify/fixed_error's affine forms on sub-boxes) on the new shapes: its integer model
+    equals the C bit for bit, its bound holds on fresh samples, corners and adversarial inputs against the
+    ONNX network read by the certifier (float64), and it is tighter than the generator's interval bound."""
+    import shutil
+
+    from rpod.certify import fixed_error as FE
+    from rpod.certify.netread import evaluate, read_net
+    from rpod.sil.qcertificate import certify_int16
+
+    m = models[name]
+    d = tmp_path / "c"
+    shutil.copytree(m["dir"], d)
+    net = read_net(m["onnx"])
+    env = m["manifest"]["envelope"]
+    cert = certify_int16(m["onnx"], d, net, m["manifest"], np.array(env["lo"]), np.array(env["hi"]), "envelope",
+                         max_leaves=32, samples=2000)
+    fp = cert["fixed_point"]
+    bound = np.array(fp["C_minus_N"])
+    assert fp["bit_identical_states"] > 2000 and np.all(np.isfinite(bound))
+    x = np.concatenate([_inputs(m, 20000, 21), _adversarial(m)])
+    model = FE.IntModel.from_data(Q.integer_model_data(m["q"]))
+    meas = np.abs(FE.run(model, x) - evaluate(net, x.astype(np.float64))).max(0)
+    assert np.all(meas <= bound), (meas, bound)
+    assert np.all(bound <= np.array(m["manifest"]["fixed_point"]["certified_bound"]))
+
+
+def test_rpod_certify_refuses_a_linear_hidden_layer_and_a_changed_integer_model(models, tmp_path):
+    """The bound engine merges a linear hidden layer into the next: refused, naming it. And a planted defect in
+    the integer model (leaky relu's slope one code off) is caught against the C before any bound is given."""
+    import shutil
+
+    from rpod.certify import fixed_error as FE
+    from rpod.certify.netread import CertifyError, read_net
+    from rpod.sil.qcertificate import certify_int16, check_against_c
+
+    m = models["linear"]
+    d = tmp_path / "c"
+    shutil.copytree(m["dir"], d)
+    env = m["manifest"]["envelope"]
+    with pytest.raises(CertifyError, match="a linear hidden layer"):
+        certify_int16(m["onnx"], d, read_net(m["onnx"]), m["manifest"], np.array(env["lo"]), np.array(env["hi"]),
+                      "envelope", max_leaves=16, samples=500)
+    mixed = models["mixed"]
+    model = FE.IntModel.from_data(Q.integer_model_data(mixed["q"]))
+    assert check_against_c(model, mixed["dir"], _inputs(mixed, 3000, 22)) > 3000
+    leaky = next(L for L in model.layers if L.act == "leaky_relu")
+    leaky.leaky_a += 1
+    with pytest.raises(CertifyError, match="the C differs from the integer model"):
+        check_against_c(model, mixed["dir"], _inputs(mixed, 3000, 22))
