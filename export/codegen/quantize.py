@@ -2,10 +2,13 @@
 
 `rpod codegen --precision int16` compiles this integer form (export/qcodegen.py prints it as C). Steps:
 
-1. `lower(prog)`: the analysed IR as a `RealNet`, the network in real arithmetic: an input front end
-   (optional hemisphere flip x -> x * s when w . x < 0, elementwise affine z = a x + c, clip), tanh dense
-   layers, a linear output layer with an optional clip and a positive output scale folded in. Any other
-   op sequence is refused with a CodegenError naming the node.
+1. `lower(prog)`: the analysed IR (after passes.fold_for_fixed_point's exact folds, on a copy) as a
+   `RealNet`, the network in real arithmetic: an input front end (optional hemisphere flip x -> x * s when
+   w . x < 0, elementwise affine z = a x + c, clip), dense layers each with an activation (tanh, sigmoid,
+   relu, leaky_relu or linear) and a constant clip, then an output scale and shift (a positive scale after
+   a linear output layer's clip folded in, as rpod's own network has it) and clip. Any other op sequence is
+   refused with a CodegenError naming the node. Layers other than tanh hidden layers without a clip and a
+   linear output layer are computed per element (quantize_act_layer, act_codes, act_error).
 2. `quantize(net, envelope)`: scales. Raw inputs become int32 Q(fx_i) codes (fx_i from the envelope, so
    twice the envelope, and every input the network's input clip does not saturate, converts without
    saturation); the first layer's input is int16 Q(fz) with fz
