@@ -253,48 +253,55 @@ def lower(prog: Program) -> RealNet:
             front.clip_hi = np.minimum(front.clip_hi, float(op.attrs["hi"]))
             nodes["clip"] = op.node
             sym[op.out] = ("z",)
-        elif kind == "dense" and src is not None and (src[0] in ("x", "z") and not layers
-                                                    or src[0] in ("pre", "act") and src[1] == len(layers) - 1):
-            assert op.weight is not None
-            b = np.zeros(op.weight.shape[1]) if op.bias is None else op.bias.astype(np.float64)
-            layers.append(Layer(op.weight.astype(np.float64), b, "linear"))
-            tail = _new_tail(op.weight.shape[1])
-            nodes[f"layer{len(layers)}"] = op.node
-            sym[op.out] = ("pre", len(layers) - 1)
-        elif kind == "dense" and src is not None and src[0] in ("tail", "out"):
-            raise _refuse(op, "a dense layer after elementwise arithmetic on an activation")
-        elif kind in ACTIVATIONS and src is not None and src[0] == "pre" and src[1] == len(layers) - 1:
-            layers[-1].act = kind
-            if kind == "leaky_relu":
-                layers[-1].alpha = float(op.attrs["alpha"])
-                if not 0.0 <= layers[-1].alpha <= 1.0:
-                    raise _refuse(op, f"LeakyRelu alpha {layers[-1].alpha:g} outside [0, 1]")
-            nodes[f"act{len(layers)}"] = op.node
-            sym[op.out] = ("act", len(layers) - 1)
-        elif kind in ("clip", "min", "max") and src is not None and src[0] in ("pre", "act", "tail") \
-                and src[1] == len(layers) - 1:
-            lo, hi = _clip_bounds(op, layers[-1].w.shape[1])
-            if src[0] == "tail":
-                tail["lo"], tail["hi"] = np.maximum(tail["lo"], lo), np.minimum(tail["hi"], hi)
-                nodes["out_clip"] = op.node
-                sym[op.out] = ("out", src[1])
-            else:
-                L = layers[-1]
-                L.lo = lo if L.lo is None else np.maximum(L.lo, lo)
-                L.hi = hi if L.hi is None else np.minimum(L.hi, hi)
-                nodes[f"clip{len(layers)}"] = op.node
-                sym[op.out] = ("act", src[1])
-        elif kind in ("add", "sub", "mul", "div") and src is not None and src[0] in ("pre", "act", "tail", "out") \
-                and src[1] == len(layers) - 1:
-            _compose_output_affine(tail, op, layers[-1].w.shape[1])
-            nodes["out_affine"] = nodes.get("out_affine", "") + (" + " if "out_affine" in nodes else "") + op.node
-            sym[op.out] = ("tail", src[1])
         else:
-            raise _refuse(op, "outside the pattern")
+            sym[op.out] = _lower_layer_op(op, src, layers, tail, nodes)
     if not layers or sym.get(prog.output, ("?",))[0] not in ("pre", "act", "tail", "out"):
         raise CodegenError("--precision int16: the network must end in a dense layer (then an optional "
                            "activation, clip, elementwise scale and shift and clip)")
     return _finish(RealNet(front, layers, np.array([]), np.array([]), nodes), tail)
+
+
+def _lower_layer_op(op: Any, src: tuple | None, layers: list[Layer], tail: dict[str, Any],
+                    nodes: dict[str, str]) -> tuple:
+    """One op of the layers and the output stage: appends a layer, sets its activation or clip, or composes
+    the output scale, shift and clip (tail, in place); returns the op's symbolic value, or refuses it."""
+    last = src is not None and src[0] in ("pre", "act", "tail", "out") and src[1] == len(layers) - 1
+    if op.kind == "dense" and src is not None and (src[0] in ("x", "z") and not layers
+                                                   or src[0] in ("pre", "act") and last):
+        assert op.weight is not None
+        b = np.zeros(op.weight.shape[1]) if op.bias is None else op.bias.astype(np.float64)
+        layers.append(Layer(op.weight.astype(np.float64), b, "linear"))
+        tail.clear()
+        tail.update(_new_tail(op.weight.shape[1]))
+        nodes[f"layer{len(layers)}"] = op.node
+        return ("pre", len(layers) - 1)
+    if op.kind == "dense" and src is not None and src[0] in ("tail", "out"):
+        raise _refuse(op, "a dense layer after elementwise arithmetic on an activation")
+    if op.kind in ACTIVATIONS and src is not None and src[0] == "pre" and last:
+        layers[-1].act = op.kind
+        if op.kind == "leaky_relu":
+            layers[-1].alpha = float(op.attrs["alpha"])
+            if not 0.0 <= layers[-1].alpha <= 1.0:
+                raise _refuse(op, f"LeakyRelu alpha {layers[-1].alpha:g} outside [0, 1]")
+        nodes[f"act{len(layers)}"] = op.node
+        return ("act", len(layers) - 1)
+    if op.kind in ("clip", "min", "max") and src is not None and src[0] in ("pre", "act", "tail") and last:
+        lo, hi = _clip_bounds(op, layers[-1].w.shape[1])
+        if src[0] == "tail":
+            tail["lo"], tail["hi"] = np.maximum(tail["lo"], lo), np.minimum(tail["hi"], hi)
+            nodes["out_clip"] = op.node
+            return ("out", src[1])
+        L = layers[-1]
+        L.lo = lo if L.lo is None else np.maximum(L.lo, lo)
+        L.hi = hi if L.hi is None else np.minimum(L.hi, hi)
+        nodes[f"clip{len(layers)}"] = op.node
+        return ("act", src[1])
+    if op.kind in ("add", "sub", "mul", "div") and src is not None and src[0] in ("pre", "act", "tail", "out") \
+            and last:
+        _compose_output_affine(tail, op, layers[-1].w.shape[1])
+        nodes["out_affine"] = nodes.get("out_affine", "") + (" + " if "out_affine" in nodes else "") + op.node
+        return ("tail", len(layers) - 1)
+    raise _refuse(op, "outside the pattern")
 
 
 def _clip_bounds(op: Any, m: int) -> tuple[np.ndarray, np.ndarray]:
