@@ -277,6 +277,8 @@ def _lower_layer_op(op: Any, src: tuple | None, layers: list[Layer], tail: dict[
         return ("pre", len(layers) - 1)
     if op.kind == "dense" and src is not None and src[0] in ("tail", "out"):
         raise _refuse(op, "a dense layer after elementwise arithmetic on an activation")
+    if op.kind in ACTIVATIONS and src is not None and src[0] == "act" and last and layers[-1].act == "linear":
+        raise _refuse(op, "an activation after a clip (SB3's gSDE Hardtanh, then tanh)")
     if op.kind in ACTIVATIONS and src is not None and src[0] == "pre" and last:
         layers[-1].act = op.kind
         if op.kind == "leaky_relu":

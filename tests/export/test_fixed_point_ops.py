@@ -341,6 +341,8 @@ def _refused(model: onnx.ModelProto, tmp_path: Path, words: str) -> None:
      r"the output scale and shift do not compose exactly in binary64"),
     ([(6, "Tanh", {}, []), (2, "Tanh", {}, [])], [("Add", 1.0), ("Clip", -1.0, 1.0), ("Mul", 2.0)],
      r"op Mul at node 'tail2/Mul' is not supported \(arithmetic after the output clip\)"),
+    ([(6, "Relu", {}, []), (2, "", {}, [("Clip", -2.0, 2.0)])], [("Tanh",)],  # SB3 SAC with gSDE
+     r"op Tanh at node 'tail0/Tanh' is not supported \(an activation after a clip"),
 ])
 def test_unsupported_patterns_are_refused_naming_the_op(tmp_path, capsys, layers, tail, words):
     _refused(act_mlp_model(layers, 3, [1.0, 1.0, 1.0], tail=tail), tmp_path, words)
