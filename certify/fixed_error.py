@@ -544,7 +544,9 @@ def general_plan(chain: Chain, m: IntModel) -> tuple[Plan | None, list[GeneralSt
     out_affine = None
     n = len(m.out_lo_code)
     if k < len(L) and L[k].kind == "affine" and _is_diag(affine_parts(L[k])[0]):
-        out_affine, k = k, k + 1
+        Md, cd = affine_parts(L[k])
+        identity = bool(np.all(np.diag(Md) == 1.0) and not np.any(cd))  # an unscaling that composes to y
+        out_affine, k = (None if identity and m.out_A is None else k), k + 1
     k, clip, lo, hi = _chain_clips(L, k, n)
     if k != len(L) or (out_affine is not None) != (m.out_A is not None):
         raise CertifyError("int16 certification: the network's layers do not match the integer controller's "

@@ -51,7 +51,13 @@ SYNTHETIC = {
     "sigmoid": dict(n_in=3, env_hi=[1, 1, 8], seed=3,
                     layers=[(10, "Tanh", {}, []), (4, "Sigmoid", {}, [("Clip", 0.1, 0.9)])]),
 }
-SB3 = {"ppo": ("PPO", 11), "sac": ("SAC", 12), "td3": ("TD3", 13)}
+# name: (algorithm, seed, environment, extra arguments); ppo_squash: tanh then the unscaling of a [-1, 1] box,
+# which composes to the identity (the bound engine keeps it as a diagonal affine layer)
+SB3 = {"ppo": ("PPO", 11, "Pendulum-v1", {"policy_kwargs": {"net_arch": [16, 16]}}),
+       "sac": ("SAC", 12, "Pendulum-v1", {"policy_kwargs": {"net_arch": [16, 16]}}),
+       "td3": ("TD3", 13, "Pendulum-v1", {"policy_kwargs": {"net_arch": [16, 16]}}),
+       "ppo_squash": ("PPO", 14, "MountainCarContinuous-v0",
+                      {"use_sde": True, "policy_kwargs": {"squash_output": True, "net_arch": [16]}})}
 NAMES = [*SYNTHETIC, "arch", *SB3]
 
 
@@ -71,10 +77,9 @@ def _onnx_for(name: str, root: Path) -> Path:
 
     from rpod.export.sb3 import export_sb3
 
-    algo, seed = SB3[name]
+    algo, seed, env_id, kwargs = SB3[name]
     torch.set_num_threads(1)
-    getattr(sb3, algo)("MlpPolicy", "Pendulum-v1", seed=seed, policy_kwargs={"net_arch": [16, 16]}).save(
-        root / f"{name}.zip")
+    getattr(sb3, algo)("MlpPolicy", env_id, seed=seed, **kwargs).save(root / f"{name}.zip")
     export_sb3(root / f"{name}.zip", root / f"{name}.onnx", n_verify=256)
     return root / f"{name}.onnx"
 
@@ -360,7 +365,7 @@ def test_a_min_of_two_run_time_values_is_refused(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ rpod certify
-@pytest.mark.parametrize("name", ["mixed", "sigmoid", "arch", "ppo", "sac"])
+@pytest.mark.parametrize("name", ["mixed", "sigmoid", "arch", "ppo", "sac", "ppo_squash"])
 def test_rpod_certify_bounds_the_general_shapes(models, name, tmp_path):
     """`rpod certify` (certify/fixed_error's affine forms on sub-boxes) on the new shapes: its integer model
     equals the C bit for bit, its bound holds on fresh samples, corners and adversarial inputs against the
