@@ -598,7 +598,7 @@ def _piecewise_pair(pair: Z.Pair, bounds, alpha: float, L: IntLayer) -> Z.Pair:
     s_lo = np.where(gh < 0, alpha, np.where(gl >= 0, 1.0, min(alpha, 1.0)))
     s_hi = np.where(gh < 0, alpha, np.where(gl >= 0, 1.0, max(alpha, 1.0)))
     e = pair.e.scale((s_lo + s_hi) / 2)
-    own = 0.0
+    own = np.zeros_like(E)
     if L.act == "leaky_relu":
         fo = L.out_frac[:E.shape[1]].astype(np.float64)
         a_int = L.leaky_a / 2.0**L.leaky_s
