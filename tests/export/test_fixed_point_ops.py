@@ -159,7 +159,7 @@ def test_arch_comp_network_lowers_to_three_tanh_layers_with_the_exact_folds(mode
 
 def test_folds_are_done_only_where_exact():
     """fold_for_fixed_point leaves an add whose sum is not a binary64 number (1 + 2^-60) and a dense op
-    whose matrix mixes columns; it folds a power-of-two division and an exact add."""
+    whose matrix mixes columns; it folds a power-of-two division, an exact add and c - y (-W, c - b)."""
     from rpod.export.codegen.ir import Const, Op, Program, Ref, Value
 
     def prog(ops, n_vals):
@@ -175,6 +175,10 @@ def test_folds_are_done_only_where_exact():
     p = passes.fold_for_fixed_point(prog([copy.deepcopy(dense), div, add], 4))
     assert [op.kind for op in p.ops] == ["dense"] and p.ops[0].out == 3
     assert np.array_equal(p.ops[0].weight, w / 4) and np.array_equal(p.ops[0].bias, [0.75, 0.0])
+    rsub = Op("sub", 2, [Const(np.array([0.5, 2.0]), "c"), Ref(1)], "r", "Sub")  # c - y: -W, c - b
+    p = passes.fold_for_fixed_point(prog([copy.deepcopy(dense), rsub], 3))
+    assert [op.kind for op in p.ops] == ["dense"]
+    assert np.array_equal(p.ops[0].weight, -w) and np.array_equal(p.ops[0].bias, [-0.5, 1.0])
     mix = Op("dense", 2, [Ref(1)], "e", "MatMul", {"origin": "v"}, weight=np.ones((2, 2)))
     p = passes.fold_for_fixed_point(prog([copy.deepcopy(dense), mix], 3))
     assert [op.kind for op in p.ops] == ["dense", "dense"]
