@@ -420,3 +420,35 @@ def test_rpod_certify_refuses_a_linear_hidden_layer_and_a_changed_integer_model(
     leaky.leaky_a += 1
     with pytest.raises(CertifyError, match="the C differs from the integer model"):
         check_against_c(model, mixed["dir"], _inputs(mixed, 3000, 22))
+
+
+@pytest.mark.parametrize("act, attrs", [("LeakyRelu", {"alpha": 0.3}), ("Sigmoid", {}), ("Relu", {})])
+def test_rpod_certify_activation_rules_hold_and_are_tight(act, attrs, tmp_path):
+    """certify/fixed_error's rule for one activation, alone: a hidden layer whose pre-activations the integers
+    hold exactly (weights, bias and input grid exact), then an output layer that copies it (identity weights,
+    whose own rounding is negligible in its 24-bit codes). The certified |C - N| must hold on every input code
+    and the largest measured error reach at least a quarter of it (the bound also carries the input stage's
+    rounding, which these exact inputs do not incur). Catches an unsound rule (a slope range that misses the
+    kink, a sigmoid not halved back, a clamp gap left out) and a grossly loose one; a single dropped half
+    code is within that slack (test_activation_error_models_hold_and_are_tight pins the generator's)."""
+    from onnx import numpy_helper
+
+    from rpod.certify import fixed_error as FE
+    from rpod.certify.netread import evaluate, read_net
+    from rpod.sil.qcertificate import certify_int16
+
+    model = act_mlp_model([(4, act, attrs, []), (4, "", {}, [])], 1, [4.0], seed=9)
+    exact = {"W0": [[1.0, 0.75, -1.5, 0.5]], "b0": [0.0, 0.125, 0.25, -0.5], "W1": np.eye(4), "b1": np.zeros(4)}
+    for init in model.graph.initializer:
+        if init.name in exact:
+            init.CopyFrom(numpy_helper.from_array(np.asarray(exact[init.name], np.float32), init.name))
+    p = save(model, tmp_path / "m.onnx")
+    man = generate(p, tmp_path / "c", precision="int16")
+    net = read_net(p)
+    cert = certify_int16(p, tmp_path / "c", net, man, np.array([-4.0]), np.array([4.0]), "envelope",
+                         max_leaves=64, samples=500)
+    bound = np.array(cert["fixed_point"]["C_minus_N"])
+    q, _ = Q.choose(Q.lower(passes.optimise(build_program(model))), np.array([-4.0]), np.array([4.0]))
+    x = (np.arange(-4 * 2**q.inp.fz, 4 * 2**q.inp.fz + 1) * 2.0 ** -q.inp.fz).astype(np.float32)[:, None]
+    meas = np.abs(FE.run(FE.IntModel.from_data(Q.integer_model_data(q)), x) - evaluate(net, x.astype(np.float64)))
+    assert np.all(meas.max(0) <= bound) and meas.max() >= 0.25 * bound.max(), (act, meas.max(0), bound)
