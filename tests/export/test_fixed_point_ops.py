@@ -428,9 +428,9 @@ def test_rpod_certify_activation_rules_hold_and_are_tight(act, attrs, tmp_path):
     hold exactly (weights, bias and input grid exact), then an output layer that copies it (identity weights,
     whose own rounding is negligible in its 24-bit codes). The certified |C - N| must hold on every input code
     and the largest measured error reach at least a quarter of it (the bound also carries the input stage's
-    rounding, which these exact inputs do not incur). Catches an unsound rule (a slope range that misses the
-    kink, a sigmoid not halved back, a clamp gap left out) and a grossly loose one; a single dropped half
-    code is within that slack (test_activation_error_models_hold_and_are_tight pins the generator's)."""
+    rounding, which these exact inputs do not incur). Catches a rule applied to the wrong pre-activation (the
+    sigmoid's halving forgotten: tried) and a grossly loose rule; a single dropped half code is within that
+    slack (test_activation_error_models_hold_and_are_tight pins the generator's rules to the half code)."""
     from onnx import numpy_helper
 
     from rpod.certify import fixed_error as FE
