@@ -437,12 +437,10 @@ def cmd_pil(args: argparse.Namespace) -> dict:
         raise InputError(f"--open-loop needs at least 16 inputs and no --rta (got {args.open_loop})")
     targets = list(dict.fromkeys(args.target or ["cortex-m7"]))
     say = None if args.quiet else (lambda s: print(s, flush=True))
+    sc = load_scenario(args.config) if args.open_loop is None else None  # open loop: no plant, no scenario
     c_record = check_unmodified(args.c_dir, args.allow_modified_c)
-    sc, scenario_record = None, None
-    if args.open_loop is None:
-        sc = load_scenario(args.config)
-        scenario_record = check_scenario(scenario_hash_of("c", args.c_dir), sc, args.c_dir,
-                                         args.allow_scenario_mismatch)
+    scenario_record = None if sc is None else check_scenario(scenario_hash_of("c", args.c_dir), sc, args.c_dir,
+                                                             args.allow_scenario_mismatch)
     if args.open_loop is not None:  # any controller: inputs of its envelope box, no plant
         from rpod.sil.pil.runner import open_loop_vectors
 
