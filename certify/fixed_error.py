@@ -731,7 +731,8 @@ def general_case_bound(chain: Chain, m: IntModel, lo: np.ndarray, hi: np.ndarray
         e = pair.a.scale(np.broadcast_to(a_int - d, (B, d.size)), c_int - cd) + pair.e.scale(
             np.broadcast_to(a_int, (B, d.size)))
         balls, slack = pair.balls.scale(np.broadcast_to(a_int, (B, d.size)))
-        pair = Z.Pair(a, Z.Form(e.c, e.G, e.r + slack), balls).with_fresh_error(np.broadcast_to(2.0 ** (-fo - 1) * (1 + MARGIN_REL), (B, d.size)).copy())
+        half = np.broadcast_to(2.0 ** (-fo - 1) * (1 + MARGIN_REL), (B, d.size)).copy()
+        pair = Z.Pair(a, Z.Form(e.c, e.G, e.r + slack), balls).with_fresh_error(half)
     al, ah = pair.a.range()
     st = steps[-1]
     pre = out_affine if out_affine is not None else (st.dense if st.act is None else st.act)

@@ -609,8 +609,10 @@ def _add_codegen_command(sub: Any) -> None:
     p.add_argument("--precision", choices=("float", "double", "int16"), default="float",
                    help="float, double, or int16 fixed point (integer arithmetic only; needs rpod.envelope; the "
                         "network must be an MLP: [flip] -> elementwise affine -> [clip] -> dense layers, each with "
-                        "tanh, sigmoid, relu, leaky relu or none and a constant clip/min/max -> [elementwise scale "
-                        "and shift] -> [clip]: an op outside that is refused, naming it and its node) "
+                        "tanh, sigmoid, relu or leaky relu (the last layer also none) and a constant clip/min/max -> "
+                        "[elementwise scale and shift] -> [clip]: an op outside that is refused, naming it and its "
+                        "node; the manifest states certify/fixed_error's bound on |C - network| over the envelope, "
+                        "and a network it cannot bound, e.g. a linear hidden layer, is refused) "
                         "(default: %(default)s)")
     p.add_argument("--rta", metavar="SCENARIO.toml",
                    help="add the run-time assurance layer (filter + backup, rpod.control.rta) for this scenario")

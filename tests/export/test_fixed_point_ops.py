@@ -1,14 +1,16 @@
 """`rpod codegen --precision int16` beyond rpod's own network: every MLP the float generator accepts.
 
 Models: three synthetic MLPs that between them use every new op (LeakyRelu, Sigmoid hidden and as output,
-Relu, a bias-free MatMul, a diagonal pre-scale MatMul, a linear hidden layer, Clip / Min / Max after an
-activation and on the output, an output scale and shift after tanh), the ARCH-COMP 2024 docking network
+Relu, a bias-free MatMul, a diagonal pre-scale MatMul, Clip / Min / Max after an activation and on the
+output, an output scale and shift after tanh; a linear hidden layer is refused: certify/fixed_error does not
+bound it), the ARCH-COMP 2024 docking network
 (configs/reach/arch_docking, its initial set as the envelope) and untrained Stable-Baselines3 PPO, SAC and
 TD3 actors exported by rpod's SB3 import. References, independent of the code under test:
 
 - ONNX Runtime for the real-arithmetic network the quantiser lowers to (the folds are exact);
 - the numpy integer model (quantize.run) for the C, bit for bit, on the host and on Cortex-M3/M4F/M7;
-- the real network in float64, layer by layer, for every layer's certified error bound;
+- the real network in float64 (and the certifier's ONNX reading, certify/netread) for the certified bound
+  that the manifest states (certify/fixed_error over the envelope as one box);
 - `rpod sil`'s own open-loop comparison with ONNX Runtime, for its int16 tolerance and the certified bound.
 """
 
@@ -42,10 +44,9 @@ SYNTHETIC = {
                   layers=[(12, "LeakyRelu", {"alpha": 0.1, "dense": "MatMul"}, []), (10, "Sigmoid", {}, []),
                           (8, "Relu", {}, [("Clip", 0.0, 0.8)]), (3, "Tanh", {}, [])],
                   tail=[("Mul", 2.5), ("Add", -0.5)]),
-    # diagonal pre-scale MatMul, Relu + Min, a linear hidden layer, Tanh + Max, linear output, Sub, Max, Min
+    # diagonal pre-scale MatMul, Relu + Min, Tanh + Max, linear output, Sub, Max, Min
     "linear": dict(n_in=4, env_hi=[50, 50, 0.5, 0.5], seed=2, front=[("Diag", [0.02, 0.02, 2, 2])],
-                   layers=[(16, "Relu", {}, [("Min", 1.5)]), (6, "", {}, []), (8, "Tanh", {}, [("Max", -0.9)]),
-                           (2, "", {}, [])],
+                   layers=[(16, "Relu", {}, [("Min", 1.5)]), (8, "Tanh", {}, [("Max", -0.9)]), (2, "", {}, [])],
                    tail=[("Sub", 0.25), ("Max", -0.9), ("Min", 0.75)]),
     # Tanh hidden, Sigmoid output with a Clip
     "sigmoid": dict(n_in=3, env_hi=[1, 1, 8], seed=3,
@@ -87,6 +88,8 @@ def _onnx_for(name: str, root: Path) -> Path:
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """name -> the model's ONNX, int16 C directory, manifest, real network, integer model and certificate."""
+    from rpod.certify.netread import read_net
+
     root = tmp_path_factory.mktemp("q16ops")
     out = {}
     for name in NAMES:
@@ -96,7 +99,7 @@ def models(tmp_path_factory):
         env = manifest["envelope"]
         lo = np.array(env["lo"], dtype=np.float32).astype(np.float64)
         hi = np.array(env["hi"], dtype=np.float32).astype(np.float64)
-        q, cert = Q.choose(net, lo, hi)
+        q, cert = Q.choose(net, lo, hi, read_net(onnx_path))
         out[name] = {"onnx": onnx_path, "dir": root / f"c_{name}", "manifest": manifest, "net": net, "q": q,
                      "cert": cert, "lo": lo, "hi": hi}
     return out
@@ -120,16 +123,6 @@ def _adversarial(m) -> np.ndarray:
         g = np.array([net.forward((mid + eps * np.eye(len(mid))[i])[None])[0, k] - base[k] for i in range(len(mid))])
         xs += [np.where(g > 0, hi, lo), np.where(g < 0, hi, lo)]
     return np.array(xs, dtype=np.float32)
-
-
-def _layer_reals(net: Q.RealNet, x: np.ndarray) -> list[np.ndarray]:
-    """The real network's values after the input stage and after each layer's activation and clip."""
-    h = net.front_real(x.astype(np.float64))
-    vals = [h]
-    for layer in net.layers:
-        h = layer.activate(h @ layer.w + layer.b)
-        vals.append(h)
-    return vals
 
 
 # ------------------------------------------------------------------------------------------ lowering
@@ -223,59 +216,29 @@ def test_strict_flags_no_float_and_only_the_kernels_used(models, name, require_t
 
 # ------------------------------------------------------------------------------------------ the bound
 @pytest.mark.parametrize("name", NAMES)
-def test_every_layers_certified_error_holds(models, name):
-    """Per layer, |integer codes / 2^frac - the real network's value| within the certificate's stated error for
-    that layer, on samples, corners and adversarial inputs; and the output's within the certified bound.
-    Catches an error model that drops a term (a requantisation's half code, leaky relu's second rounding or
-    its slope's rounding, the output affine's coefficient roundings, a clamp gap)."""
+def test_the_manifests_certified_bound_holds(models, name):
+    """The manifest's bound is certify/fixed_error's over the envelope as one box (the format's choice, on the
+    certifier's reading of the ONNX file): |integer controller - network| within it on samples, corners and
+    adversarial inputs, against both the lowered network and the certifier's own evaluation (float64). Catches
+    an error rule that drops a term (a requantisation's half code, leaky relu's slope rounding, the output
+    affine's coefficient roundings, a clamp gap, a ball left out where a general layer carries the error)."""
+    from rpod.certify.netread import evaluate, read_net
+
     m = models[name]
     x = np.concatenate([_inputs(m, 20000, 5), _adversarial(m)])
-    out, _, trace = Q.run(m["q"], x, with_layers=True)
-    reals = _layer_reals(m["net"], x)
-    for k, (ql, layer_rep) in enumerate(zip(m["q"].layers, m["cert"]["layers"][1:])):
-        n = ql.n_out
-        if k == len(m["q"].layers) - 1 and not ql.generic:
-            break  # a linear output layer: its codes are the output's (checked below)
-        got = trace[k + 1][:, :n] * 2.0 ** -ql.out_frac[:n].astype(np.float64)
-        err = np.abs(got - reals[k + 1]).max(0)
-        assert np.all(err <= np.array(layer_rep["err"])), (k, err, layer_rep["err"])
-    meas = np.abs(out.astype(np.float64) - m["net"].forward(x.astype(np.float64))).max(0)
-    assert np.all(meas <= m["cert"]["bound"]), (meas, m["cert"]["bound"])
+    out, _ = Q.run(m["q"], x)
+    bound = np.array(m["manifest"]["fixed_point"]["certified_bound"])
     assert m["manifest"]["fixed_point"]["certified_bound"] == [float(v) for v in m["cert"]["bound"]]
-
-
-@pytest.mark.parametrize("act, attrs", [("LeakyRelu", {"alpha": 0.3}), ("Sigmoid", {}), ("Relu", {}),
-                                        ("Tanh", {})])
-def test_activation_error_models_hold_and_are_tight(act, attrs):
-    """One layer whose pre-activations the integers hold exactly (weights and bias exact in their formats,
-    inputs on the input codes' grid): the measured error of the activation on codes is within its stated
-    error model (quantize.act_error with no incoming error) and reaches at least half of it. Catches a
-    dropped term (leaky relu's second rounding, the requantisation's half code, the tanh table's error,
-    sigmoid's halving of it) and a grossly loose one."""
-    model = act_mlp_model([(4, act, attrs, []), (1, "", {}, [])], 1, [4.0], seed=9)
-    net = Q.lower(passes.optimise(build_program(model)))
-    net.layers[0].w[:] = [[1.0, 0.75, -1.5, 0.5]]
-    net.layers[0].b[:] = [0.0, 0.125, 0.25, -0.5]
-    lo, hi = np.array([-4.0]), np.array([4.0])
-    q, _ = Q.choose(net, lo, hi)
-    ql, layer = q.layers[0], net.layers[0]
-    pre = Q.integer_pre(layer) if act == "Sigmoid" else layer
-    assert np.array_equal(ql.wq[:1, :4] * 2.0 ** -ql.fw[:4].astype(np.float64), pre.w)
-    x = (np.arange(-4 * 2**q.inp.fz, 4 * 2**q.inp.fz + 1) * 2.0 ** -q.inp.fz).astype(np.float32)[:, None]
-    _, _, trace = Q.run(q, x, with_layers=True)
-    assert np.array_equal(trace[0][:, 0] * 2.0 ** -q.inp.fz, x[:, 0])  # the input codes are exact
-    got = trace[1][:, :4] * 2.0 ** -ql.out_frac[:4].astype(np.float64)
-    err = np.abs(got - _layer_reals(net, x)[1]).max(0)
-    plo, phi = (x.min() * pre.w[0] + pre.b), (x.max() * pre.w[0] + pre.b)
-    plo, phi = np.minimum(plo, phi), np.maximum(plo, phi)
-    if ql.generic:
-        stated, _, _ = Q.act_error(layer, ql, q.fh, plo, phi, np.zeros(4))
-    else:  # a tanh hidden layer without a clip: the fast kernel, its model in certify's tanh rule
-        stated = Q.tanh_q_error(q.fh) + 2.0 ** (-Q.Z_FRAC - 1)
-    assert np.all(err <= stated) and err.max() >= 0.5 * np.max(stated), (act, err, stated)
+    assert np.all(np.isfinite(bound)) and m["manifest"]["fixed_point"]["method"].startswith("certify/fixed_error")
+    for ref in (m["net"].forward(x.astype(np.float64)), evaluate(read_net(m["onnx"]), x.astype(np.float64))):
+        meas = np.abs(out.astype(np.float64) - ref).max(0)
+        assert np.all(meas <= bound), (meas, bound)
 
 
 # ------------------------------------------------------------------------------------------ SIL and PIL
+BOUND_ABOVE_SIL_TOLERANCE = {"linear", "arch"}  # the manifest's bound (one box) > 0.5 % of a limit
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_sil_passes_and_its_measured_error_is_within_the_certified_bound(models, name):
     from rpod.sil.foreign import run_foreign_sil
@@ -288,6 +251,9 @@ def test_sil_passes_and_its_measured_error_is_within_the_certified_bound(models,
     # |C - ONNX Runtime| <= |C - N| + |N - ONNX Runtime| (float32 inference, far below 1e-5)
     bound = np.array(m["manifest"]["fixed_point"]["certified_bound"])
     assert np.all(np.array(ol["max_abs_err_c_vs_onnx"]) <= bound + 1e-5)
+    # a fact, not hidden: over the envelope as one box the bound of these two is above the SIL's tolerance
+    # (linear 1.56 x, ARCH-COMP 1.98 x; measured 0.04 x, 0.08 x); `rpod certify` on sub-boxes refines it
+    assert bool(np.any(bound > np.array(ol["tolerance"]))) == (name in BOUND_ABOVE_SIL_TOLERANCE), bound
 
 
 def test_sil_fails_a_c_with_a_wrong_activation_clamp(models, tmp_path):
@@ -373,7 +339,8 @@ def test_a_min_of_two_run_time_values_is_refused(tmp_path):
 def test_rpod_certify_bounds_the_general_shapes(models, name, tmp_path):
     """`rpod certify` (certify/fixed_error's affine forms on sub-boxes) on the new shapes: its integer model
     equals the C bit for bit, its bound holds on fresh samples, corners and adversarial inputs against the
-    ONNX network read by the certifier (float64), and it is tighter than the generator's interval bound."""
+    ONNX network read by the certifier (float64), and splitting never raises it above the manifest's (the same
+    engine on the envelope as one box)."""
     import shutil
 
     from rpod.certify import fixed_error as FE
@@ -397,22 +364,23 @@ def test_rpod_certify_bounds_the_general_shapes(models, name, tmp_path):
     assert np.all(bound <= np.array(m["manifest"]["fixed_point"]["certified_bound"]))
 
 
-def test_rpod_certify_refuses_a_linear_hidden_layer_and_a_changed_integer_model(models, tmp_path):
-    """The bound engine merges a linear hidden layer into the next: refused, naming it. And a planted defect in
-    the integer model (leaky relu's slope one code off) is caught against the C before any bound is given."""
-    import shutil
+def test_a_linear_hidden_layer_is_refused_without_a_bound(tmp_path, capsys):
+    """The bound engine merges a linear hidden layer into the next, so certify/fixed_error cannot bound its
+    integers: codegen refuses the network (one line, nothing written) rather than state no bound or another's."""
+    model = act_mlp_model([(8, "Relu", {}, []), (6, "", {}, []), (2, "", {}, [])], 3, [1.0, 1.0, 1.0])
+    _refused(model, tmp_path, r"--precision int16: no sound error bound for this network \(int16 certification: "
+                              r"a linear hidden layer")
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "a linear hidden layer" in err
 
+
+def test_rpod_certify_catches_a_changed_integer_model(models):
+    """A planted defect in the integer model (leaky relu's slope one code off) is caught against the C before
+    any bound is given."""
     from rpod.certify import fixed_error as FE
-    from rpod.certify.netread import CertifyError, read_net
-    from rpod.sil.qcertificate import certify_int16, check_against_c
+    from rpod.certify.netread import CertifyError
+    from rpod.sil.qcertificate import check_against_c
 
-    m = models["linear"]
-    d = tmp_path / "c"
-    shutil.copytree(m["dir"], d)
-    env = m["manifest"]["envelope"]
-    with pytest.raises(CertifyError, match="a linear hidden layer"):
-        certify_int16(m["onnx"], d, read_net(m["onnx"]), m["manifest"], np.array(env["lo"]), np.array(env["hi"]),
-                      "envelope", max_leaves=16, samples=500)
     mixed = models["mixed"]
     model = FE.IntModel.from_data(Q.integer_model_data(mixed["q"]))
     assert check_against_c(model, mixed["dir"], _inputs(mixed, 3000, 22)) > 3000
@@ -430,7 +398,7 @@ def test_rpod_certify_activation_rules_hold_and_are_tight(act, attrs, tmp_path):
     and the largest measured error reach at least a quarter of it (the bound also carries the input stage's
     rounding, which these exact inputs do not incur). Catches a rule applied to the wrong pre-activation (the
     sigmoid's halving forgotten: tried) and a grossly loose rule; a single dropped half code is within that
-    slack (test_activation_error_models_hold_and_are_tight pins the generator's rules to the half code)."""
+    slack."""
     from onnx import numpy_helper
 
     from rpod.certify import fixed_error as FE
@@ -448,7 +416,7 @@ def test_rpod_certify_activation_rules_hold_and_are_tight(act, attrs, tmp_path):
     cert = certify_int16(p, tmp_path / "c", net, man, np.array([-4.0]), np.array([4.0]), "envelope",
                          max_leaves=64, samples=500)
     bound = np.array(cert["fixed_point"]["C_minus_N"])
-    q, _ = Q.choose(Q.lower(passes.optimise(build_program(model))), np.array([-4.0]), np.array([4.0]))
+    q, _ = Q.choose(Q.lower(passes.optimise(build_program(model))), np.array([-4.0]), np.array([4.0]), net)
     x = (np.arange(-4 * 2**q.inp.fz, 4 * 2**q.inp.fz + 1) * 2.0 ** -q.inp.fz).astype(np.float32)[:, None]
     meas = np.abs(FE.run(FE.IntModel.from_data(Q.integer_model_data(q)), x) - evaluate(net, x.astype(np.float64)))
     assert np.all(meas.max(0) <= bound) and meas.max() >= 0.25 * bound.max(), (act, meas.max(0), bound)
