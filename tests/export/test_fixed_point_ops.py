@@ -253,6 +253,7 @@ def test_sil_passes_and_its_measured_error_is_within_the_certified_bound(models,
     assert np.all(np.array(ol["max_abs_err_c_vs_onnx"]) <= bound + 1e-5)
     # a fact, not hidden: over the envelope as one box the bound of these two is above the SIL's tolerance
     # (linear 1.56 x, ARCH-COMP 1.98 x; measured 0.04 x, 0.08 x); `rpod certify` on sub-boxes refines it
+    # (ARCH-COMP: under 0.005 with --int16-boxes 256, not with 64)
     assert bool(np.any(bound > np.array(ol["tolerance"]))) == (name in BOUND_ABOVE_SIL_TOLERANCE), bound
 
 
