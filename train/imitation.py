@@ -30,8 +30,7 @@ import torch
 from rpod.dynamics.initial import sample_range
 from rpod.dynamics.plant import docked, port_state, saturate, step
 from rpod.scenario.config import Scenario
-from rpod.train.networks import Actor
-from rpod.train.normalizer import RunningNormalizer
+from rpod.train.networks import Actor, RunningNormalizer
 
 Expert = Callable[[np.ndarray], np.ndarray]
 

@@ -6,7 +6,7 @@ clipped surrogate -> deterministic test on the 128 edge cases -> keep the best p
 The paper's choices, and where rpod departs from them (each a [train] key):
 
 * Gaussian policy with a state-independent learned log-std; networks of the paper's sizes (networks.py).
-* Inputs scaled by a running mean/std of visited states, frozen into the checkpoint (normalizer.py).
+* Inputs scaled by a running mean/std of visited states, frozen into the checkpoint (networks.RunningNormalizer).
 * Two discount factors: r1 (shaping) with gamma1 = 0.98 and r2 (docking bonus) with gamma2 = 0.995, each
   with its own value head; the advantage is the sum of the two streams' advantages (paper eq.
   doublediscountadv). The paper uses Monte-Carlo returns; rpod uses GAE (gae_lambda) per stream.
@@ -51,8 +51,7 @@ from rpod.scenario.config import ConfigError, Scenario
 from rpod.train.checkpoint import CheckpointError, atomic_save, load_file, policy_payload
 from rpod.train.constrained import adapt_lr_clip, lagrange_step, penalised_constraints
 from rpod.train.hyperparams import TrainConfig
-from rpod.train.networks import Actor, Critic
-from rpod.train.normalizer import RunningNormalizer
+from rpod.train.networks import Actor, Critic, RunningNormalizer
 from rpod.train.selection import (
     BackgroundTest,
     Evaluator,

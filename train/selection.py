@@ -26,8 +26,7 @@ from rpod.control.reward import reward_terms, split_rewards
 from rpod.dynamics.constraints import path_constraints_violated
 from rpod.dynamics.plant import collided, docked, step
 from rpod.scenario.config import Scenario, scenario_from_table
-from rpod.train.networks import Actor
-from rpod.train.normalizer import RunningNormalizer
+from rpod.train.networks import Actor, RunningNormalizer
 from rpod.train.vec_env import edge_case_states
 
 Evaluator = Callable[[Actor, RunningNormalizer], dict]

@@ -12,8 +12,7 @@ from rpod.dynamics.initial import initial_states
 from rpod.sim.montecarlo import visited_states
 from rpod.train.checkpoint import load_file
 from rpod.train.imitation import ImitationPlan, warm_start
-from rpod.train.networks import Actor
-from rpod.train.normalizer import RunningNormalizer
+from rpod.train.networks import Actor, RunningNormalizer
 from rpod.train.session import run_training
 
 PLAN = ImitationPlan(iterations=2, envs=48, steps_per_fit=300, batch=512, lr=3e-3, beta=0.5, range_scale=1.2)

@@ -9,7 +9,7 @@ import torch
 from toy_env import DoubleIntegratorEnv, evaluate_return
 
 from rpod.train.hyperparams import train_config_from_table
-from rpod.train.normalizer import RunningNormalizer
+from rpod.train.networks import RunningNormalizer
 from rpod.train.ppo import PPOTrainer, TrainingStopped, gae, gaussian_kl
 
 TOY = dict(num_envs=64, rollout_steps=32, epochs=4, minibatches=4, policy_hidden=[32, 32], value_hidden=[32, 32],
