@@ -1,6 +1,6 @@
 # rpod — set-up and main jobs. A fresh machine needs only Python 3.11+, pip and gcc.
 #   make pipeline   export, codegen, compile, certify, SIL and benchmark the shipped policy (build/apollo/)
-#   make train      train the shipped policy's recipe again (seed 2, as models/apollo/MODEL_CARD.md says)
+#   make train      train the shipped policy's recipe again (seed 3, as models/apollo/MODEL_CARD.md says)
 #   make wheel      sdist + wheel into dist/ (python -m build); `pip install dist/rpod-*.whl` runs anywhere
 #   make test       the test suite
 #   make bench      latency benchmarks (pytest-benchmark JSON + the native C bench)
@@ -61,7 +61,7 @@ pil: $(STAMP)
 		--out build/pil
 
 train: $(STAMP)
-	$(BIN)/rpod train --config configs/apollo.toml --out runs/apollo --seed 2
+	$(BIN)/rpod train --config configs/apollo.toml --out runs/apollo --seed 3
 
 # The commands of rpod.sim.results.SOURCES (but `rpod ship`, which the model card's results come from), in
 # data-flow order; tests/core/test_results.py checks that the two lists agree.

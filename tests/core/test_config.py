@@ -257,7 +257,7 @@ def test_train_table_uses_the_same_reader():
     from rpod.train.hyperparams import train_config_from_table
 
     cfg = train_config_from_table(table()["train"], "a.toml")
-    assert cfg.policy_hidden == (130, 88, 60) and cfg.total_steps == 16_056_320 and cfg.lr_actor == 3.0e-4
+    assert cfg.policy_hidden == (130, 88, 60) and cfg.total_steps == 32_768 and cfg.imitation_iterations == 10
     with pytest.raises(ConfigError, match=r"^a\.toml: unknown key 'train\.lr' \(known: total_steps, num_envs, "):
         train_config_from_table({"lr": 1.0}, "a.toml")
     with pytest.raises(ConfigError, match=re.escape("a.toml: 'train.minibatches' must divide train.num_envs * "
