@@ -310,9 +310,10 @@ def test_constraint_ramp_scales_the_penalty_term_of_r1(tmp_path, sc):
     torch.testing.assert_close(part.terms["constraint"], full.terms["constraint"], rtol=0, atol=0)
 
 
-def test_training_does_not_read_the_baseline_or_rta_tables(tmp_path):
-    """The shipped policy's stored table may differ from configs/apollo.toml in [baseline] and [rta] only
-    (tests/test_shipped_policy.py) because training never reads them: changing both changes no weight."""
+def test_training_reads_the_baseline_only_through_the_warm_starts_expert(tmp_path):
+    """[rta] never changes a weight; [baseline] does only through the warm start's expert (the guidance law
+    flies the baseline's attitude loop): PPO alone trains the same weights under another [baseline], a warm
+    start does not (tests/train/test_shipped_policy.py compares the stored table without [rta])."""
     import tomllib
 
     from rpod.scenario.config import DEFAULT_CONFIG, scenario_from_table
@@ -322,16 +323,25 @@ def test_training_does_not_read_the_baseline_or_rta_tables(tmp_path):
     table = tomllib.loads(DEFAULT_CONFIG.read_text())
     other = {**table, "baseline": {**table["baseline"], "cross_track_q_pos": 1.0e-3, "att_damping": 0.5},
              "rta": {**table["rta"], "hysteresis_steps": 99, "rollout_fov_deg": 5.0}}
-    cfg = train_config_from_table(table["train"], num_envs=32, rollout_steps=16, minibatches=2, epochs=2,
-                                  edge_test_every=1, edge_test_background=False)
-    runs = []
-    for i, t in enumerate((table, other)):
-        tr = docking_trainer(scenario_from_table(t), cfg, tmp_path / str(i), seed=4)
-        tr.train(total_steps=2 * cfg.batch_size, progress=False, tensorboard=False)
-        runs.append(tr)
-    for k, v in runs[0].actor.state_dict().items():
-        torch.testing.assert_close(runs[1].actor.state_dict()[k], v, rtol=0, atol=0)
-    assert runs[0].best == runs[1].best
+    small = dict(num_envs=32, rollout_steps=16, minibatches=2, epochs=2, edge_test_every=1,
+                 edge_test_background=False, imitation_envs=8, imitation_steps_per_fit=5)
+
+    def actors(iterations):
+        cfg = train_config_from_table(table["train"], imitation_iterations=iterations, **small)
+        out = []
+        for i, t in enumerate((table, other)):
+            tr = docking_trainer(scenario_from_table(t), cfg, tmp_path / f"{iterations}-{i}", seed=4)
+            tr.train(total_steps=2 * cfg.batch_size, progress=False, tensorboard=False)
+            out.append(tr)
+        return out
+
+    ppo_alone = actors(0)
+    for k, v in ppo_alone[0].actor.state_dict().items():
+        torch.testing.assert_close(ppo_alone[1].actor.state_dict()[k], v, rtol=0, atol=0)
+    assert ppo_alone[0].best == ppo_alone[1].best
+    warm = actors(1)
+    w0, w1 = (tr.actor.state_dict()["mean_net.0.weight"] for tr in warm)
+    assert not torch.equal(w0, w1)
 
 
 @pytest.mark.parametrize("key, value, problem", [("range_scale", 0.9, "at least 1"),

@@ -34,13 +34,13 @@ def test_policy_file_matches_scenario_and_card(sc):
 
 
 def test_policy_was_trained_by_the_cards_command(sc):
-    """configs/apollo.toml (scenario, [constraints] and [train]) is the table stored in the policy file, so
-    the card's `rpod train --config configs/apollo.toml ...` is the command that trained it. [rta],
-    [baseline] and [dispersions] are left out: training never reads them (the run-time assurance, its backup and
-    the fault campaign's dispersions may change under a shipped policy; the card's baseline rows are those of
-    the policy's own table)."""
+    """configs/apollo.toml (scenario, [constraints], [guidance], [baseline] and [train]) is the table stored
+    in the policy file, so the card's `rpod train --config configs/apollo.toml ...` is the command that
+    trained it. [rta] and [dispersions] are left out: training never reads them (the run-time assurance and
+    the fault campaign's dispersions may change under a shipped policy); [baseline] is read, by the warm
+    start's expert (its attitude loop)."""
     stored = torch.load(POLICY, weights_only=False)
-    unread = ("rta", "baseline", "dispersions")
+    unread = ("rta", "dispersions")
     now = {k: v for k, v in tomllib.loads(DEFAULT_CONFIG.read_text()).items() if k not in unread}
     assert now == {k: v for k, v in stored["scenario"]["table"].items() if k not in unread}
     assert stored["scenario"]["hash"] == sc.hash
