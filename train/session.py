@@ -110,7 +110,8 @@ def train_smoke_policy(out_dir: str | Path, seed: int = 0) -> Path:
     from rpod.train.checkpoint import atomic_save
 
     sc = load_scenario(DEFAULT_CONFIG)
-    cfg = train_config_from_table(sc.train, sc.path, num_envs=32, rollout_steps=16, minibatches=2, epochs=2)
+    cfg = train_config_from_table(sc.train, sc.path, num_envs=32, rollout_steps=16, minibatches=2, epochs=2,
+                                  imitation_iterations=0)
     trainer = docking_trainer(sc, cfg, out_dir, seed=seed)
     trainer.evaluate = None  # no edge-case test: write the policy file directly
     trainer.train(total_steps=32 * 16 * 3, progress=False, tensorboard=False)

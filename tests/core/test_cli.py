@@ -18,7 +18,8 @@ def rpod(*args, cwd=None):
 @pytest.fixture
 def tiny_config(tmp_path):
     text = DEFAULT_CONFIG.read_text()
-    for key, val in (("num_envs", 32), ("rollout_steps", 16), ("minibatches", 2), ("checkpoint_every", 1)):
+    for key, val in (("num_envs", 32), ("rollout_steps", 16), ("minibatches", 2), ("checkpoint_every", 1),
+                     ("imitation_iterations", 0)):  # PPO alone: the warm start takes minutes
         text = re.sub(rf"^{key} = .*$", f"{key} = {val}", text, flags=re.M)
     p = tmp_path / "tiny.toml"
     p.write_text(text)

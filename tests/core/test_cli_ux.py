@@ -35,7 +35,8 @@ def one_line_error(r, command: str, *fragments: str) -> None:
 def tiny_text() -> str:
     """The shipped config with a 32 x 16 = 512-step batch and a checkpoint after every update."""
     text = DEFAULT_CONFIG.read_text()
-    for key, val in (("num_envs", 32), ("rollout_steps", 16), ("minibatches", 2), ("checkpoint_every", 1)):
+    for key, val in (("num_envs", 32), ("rollout_steps", 16), ("minibatches", 2), ("checkpoint_every", 1),
+                     ("imitation_iterations", 0)):  # PPO alone: the warm start takes minutes
         text = re.sub(rf"^{key} = .*$", f"{key} = {val}", text, flags=re.M)
     return text
 

@@ -10,7 +10,8 @@ from rpod.train.hyperparams import train_config_from_table
 from rpod.train.policy import TorchPolicyController
 from rpod.train.ppo import docking_trainer
 
-SMALL = dict(num_envs=16, rollout_steps=8, minibatches=2, epochs=1, policy_hidden=[16, 16], value_hidden=[8, 4])
+SMALL = dict(num_envs=16, rollout_steps=8, minibatches=2, epochs=1, policy_hidden=[16, 16], value_hidden=[8, 4],
+             imitation_iterations=0)
 
 
 @pytest.fixture(scope="module")

@@ -118,7 +118,8 @@ def test_env_scales_each_penalty_by_its_multiplier_and_counts_crossings(sc):
 def test_lagrangian_run_resumes_exactly_and_records_its_multipliers(tmp_path, sc):
     torch.set_num_threads(1)
     cfg = train_config_from_table(sc.train, num_envs=32, rollout_steps=16, minibatches=2, epochs=1,
-                                  policy_hidden=[16], value_hidden=[16], **{**LAG, "lagrange_init": 0.5})
+                                  policy_hidden=[16], value_hidden=[16], imitation_iterations=0,
+                                  **{**LAG, "lagrange_init": 0.5})
 
     def trainer(run):
         return PPOTrainer(TorchVecEnv(sc, cfg.num_envs, seed=5), cfg, run, (sc.gamma1, sc.gamma2), seed=5,

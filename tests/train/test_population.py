@@ -25,6 +25,7 @@ TINY = f"""extends = "{DEFAULT_CONFIG}"
 train_episode_s = 16.0
 test_episode_s = 20.0
 [train]
+imitation_iterations = 0
 num_envs = 16
 rollout_steps = 8
 minibatches = 2
