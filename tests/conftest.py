@@ -1,6 +1,5 @@
 import os
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,12 +118,6 @@ def apollo_c_dir(tmp_path_factory):
     return onnx_path, root / "c"
 
 
-# The policy that PPO alone trained (configs/apollo-ppo.toml, seed 2), kept in the model's history when the
-# warm-started policy replaced it: the braking property is proved on it (the shipped policy refutes it,
-# docs/training.md), so the certify tests that need a proof and a planted defect that breaks it fly this one.
-FORMER_POLICY = Path(__file__).resolve().parents[1] / "models" / "apollo" / "history" / "741796022299" / "policy.pt"
-
-
 @pytest.fixture(scope="session")
 def former_c_dir(tmp_path_factory):
     """The former PPO policy exported to ONNX and generated to C (float)."""
@@ -133,6 +126,8 @@ def former_c_dir(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("former_cert")
     onnx_path = root / "policy.onnx"
+    from policies import FORMER_POLICY
+
     export_policy(FORMER_POLICY, onnx_path, n_verify=256)
     generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
     return onnx_path, root / "c"

@@ -99,10 +99,25 @@ def _output_layer_upset(c_src: str, rng: np.random.Generator) -> tuple[str, dict
     return c_src[:start] + f"{new:.9e}f" + c_src[end:], {"array": last.group(1), "bit": 30, "old": float(v), "new": new}
 
 
-def test_short_campaign_rta_keeps_every_constraint(onnx, tmp_path, sc, monkeypatch):
+@pytest.fixture(scope="module")
+def former_onnx(tmp_path_factory):
+    """The former PPO policy (tests/support/policies.py): the upset below is known to make it collide
+    (on the shipped warm-started policy the same bit leaves a command that flies it away from the LM)."""
+    from policies import FORMER_POLICY
+
+    from rpod.export.onnx_export import export_policy
+
+    p = tmp_path_factory.mktemp("former_faults_onnx") / "policy.onnx"
+    export_policy(FORMER_POLICY, p, n_verify=256)
+    return p
+
+
+@pytest.mark.parametrize("policy", ["shipped", "former"])
+def test_short_campaign_rta_keeps_every_constraint(policy, onnx, former_onnx, tmp_path, sc, monkeypatch):
     cases = ("nominal", "sign_flip", "seu", "sensor_nan", "sensor_frozen", "dispersions")
     monkeypatch.setattr(faults, "seu_variant", _output_layer_upset)
-    campaign = faults.run_campaign(onnx, "configs/apollo.toml", 12, 2026, tmp_path / "work", cases=cases,
+    model = onnx if policy == "shipped" else former_onnx
+    campaign = faults.run_campaign(model, "configs/apollo.toml", 12, 2026, tmp_path / "work", cases=cases,
                                    seu_variants=1)
     res = campaign.to_json()
     for case in cases:
@@ -114,7 +129,8 @@ def test_short_campaign_rta_keeps_every_constraint(onnx, tmp_path, sc, monkeypat
     # (the upset saturates one command of the policy: it collides without the RTA)
     assert res["cases"]["sign_flip"]["policy"]["docked"] == 0
     assert res["cases"]["sign_flip"]["policy"]["violating_runs"] > 0
-    assert res["cases"]["seu"]["policy"]["collisions"] > 0 and res["cases"]["seu"]["policy"]["violating_runs"] > 0
+    if policy == "former":
+        assert res["cases"]["seu"]["policy"]["collisions"] > 0 and res["cases"]["seu"]["policy"]["violating_runs"] > 0
     assert res["cases"]["nominal"]["policy"]["violating_runs"] == 0  # the shipped policy keeps them on its own
     assert res["cases"]["nominal"]["policy+rta"]["switches_to_backup"] == 0  # ... and the RTA stays out of the way
     files = faults.write_outputs(campaign, tmp_path / "out")
