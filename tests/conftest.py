@@ -104,30 +104,28 @@ def small_c_dir(small_policy, tmp_path_factory):
     return onnx_path, root / "c"
 
 
+def _exported_and_generated(policy, root):
+    """`policy` exported to ONNX and generated to float C under `root`: (onnx path, C directory)."""
+    from rpod.export.codegen.generate import generate
+    from rpod.export.onnx_export import export_policy
+
+    onnx_path = root / "policy.onnx"
+    export_policy(policy, onnx_path, n_verify=256)
+    generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
+    return onnx_path, root / "c"
+
+
 @pytest.fixture(scope="session")
 def apollo_c_dir(tmp_path_factory):
     """The shipped policy exported to ONNX and generated to C (float), for the certify tests."""
     from rpod.common.paths import DEFAULT_POLICY
-    from rpod.export.codegen.generate import generate
-    from rpod.export.onnx_export import export_policy
 
-    root = tmp_path_factory.mktemp("apollo_cert")
-    onnx_path = root / "policy.onnx"
-    export_policy(DEFAULT_POLICY, onnx_path, n_verify=256)
-    generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
-    return onnx_path, root / "c"
+    return _exported_and_generated(DEFAULT_POLICY, tmp_path_factory.mktemp("apollo_cert"))
 
 
 @pytest.fixture(scope="session")
 def former_c_dir(tmp_path_factory):
-    """The former PPO policy exported to ONNX and generated to C (float)."""
-    from rpod.export.codegen.generate import generate
-    from rpod.export.onnx_export import export_policy
-
-    root = tmp_path_factory.mktemp("former_cert")
-    onnx_path = root / "policy.onnx"
+    """The former PPO policy (tests/support/policies.py) exported to ONNX and generated to C (float)."""
     from policies import FORMER_POLICY
 
-    export_policy(FORMER_POLICY, onnx_path, n_verify=256)
-    generate(onnx_path, root / "c", prefix="rpod_policy", precision="float")
-    return onnx_path, root / "c"
+    return _exported_and_generated(FORMER_POLICY, tmp_path_factory.mktemp("former_cert"))
