@@ -404,6 +404,17 @@ def _dense_pair(M: np.ndarray, c: np.ndarray, L: IntLayer, pair: Z.Pair) -> Z.Pa
     return Z.Pair(a, e, balls).with_fresh_error(np.broadcast_to(half * (1 + MARGIN_REL), (B, n_out)).copy())
 
 
+def _pre_activation_ranges(pair, bounds):
+    """The real pre-activation's range (its form's, within the bound engine's layer bounds), the error's
+    magnitude E and the integer pre-activation's range (its own, within the real one widened by E)."""
+    al, ah = pair.a.range()
+    l, u = np.maximum(al, bounds[0]), np.minimum(ah, bounds[1])
+    l, u = np.minimum(l, u), np.maximum(l, u)
+    E = pair.err_mag()
+    il, ih = pair.int_range()
+    return l, u, E, np.maximum(il, l - E), np.minimum(ih, u + E)
+
+
 def _tanh_pair(m: IntModel, pair: Z.Pair, bounds) -> Z.Pair:
     """Both through tanh: the real one by its chord linearisation over its interval, the error by the mean
     value theorem over the hull of the real and integer pre-activations, s e = s_mid e + (s - s_mid) e,
@@ -412,12 +423,7 @@ def _tanh_pair(m: IntModel, pair: Z.Pair, bounds) -> Z.Pair:
     _spread_norm(affine part) + sum ||diag(s_rad) L_k||_2 (the balls' spectral norms), so that the later
     layers' signed weight sums still cancel on it."""
     pair = pair.aligned()
-    al, ah = pair.a.range()
-    l, u = np.maximum(al, bounds[0]), np.minimum(ah, bounds[1])
-    l, u = np.minimum(l, u), np.maximum(l, u)
-    E = pair.err_mag()
-    il, ih = pair.int_range()
-    il, ih = np.maximum(il, l - E), np.minimum(ih, u + E)
+    l, u, E, il, ih = _pre_activation_ranges(pair, bounds)
     dl, dh = deriv_range({"fn": "tanh"}, np.minimum(l, il), np.maximum(u, ih))
     s_mid, s_rad = (dl + dh) / 2, (dh - dl) / 2
     e = pair.e.scale(s_mid)
@@ -637,12 +643,7 @@ def _piecewise_pair(pair: Z.Pair, bounds, alpha: float, L: IntLayer) -> Z.Pair:
     alpha' v (|alpha' - alpha| |v| + half a code; relu's clamp at 0 is exact on codes). The slope's spread
     as in _tanh_pair: s_mid e + one ball of the spread (of the affine part and of the balls)."""
     pair = pair.aligned()
-    al, ah = pair.a.range()
-    lo_, hi_ = np.maximum(al, bounds[0]), np.minimum(ah, bounds[1])
-    lo_, hi_ = np.minimum(lo_, hi_), np.maximum(lo_, hi_)
-    E = pair.err_mag()
-    il, ih = pair.int_range()
-    il, ih = np.maximum(il, lo_ - E), np.minimum(ih, hi_ + E)
+    lo_, hi_, E, il, ih = _pre_activation_ranges(pair, bounds)
     f = lambda t: np.where(t < 0, alpha * t, t)  # noqa: E731
     width = hi_ - lo_
     with np.errstate(divide="ignore", invalid="ignore"):
