@@ -806,6 +806,16 @@ static int32_t explicit_band(rta_real d)
     return -1;
 }
 
+/** The closing port speed -n . v_p (m/s) within band b's [closing_min, closing_max] of E (rpod/control/rta.py
+ * closing_in_band): faster, the plume-limited braking left cannot bring it under the docking gate's maximum.
+ * @req RTA-REQ-07 RTA-REQ-08
+ */
+static int32_t closing_in_band(const rta_real v_p[3], int32_t b)
+{
+    rta_real v_ax = dot3(v_p, k_n_axis);
+    return ((k_band_closing_min[b] <= -v_ax) && (-v_ax <= k_band_closing_max[b])) ? 1 : 0;
+}
+
 /** E's bounds of the band of x (rpod/control/rta.py in_explicit_core; r_p, v_p, d: the port of x): body
  * rates, speed, lateral offset (cone), closing and lateral port speed, attitude error, line of sight.
  * @req RTA-REQ-08
@@ -839,10 +849,10 @@ static int32_t in_explicit_core(const rta_real x[13], const rta_real r_p[3], con
     if (!(norm3(lat) <= k_band_cone_tan[b] * axial)) {
         return 0;
     }
-    v_ax = dot3(v_p, k_n_axis);
-    if (!((k_band_closing_min[b] <= -v_ax) && (-v_ax <= k_band_closing_max[b]))) {
+    if (closing_in_band(v_p, b) == 0) {
         return 0;
     }
+    v_ax = dot3(v_p, k_n_axis);
     for (i = 0; i < 3; ++i) {
         v_lat[i] = v_p[i] - v_ax * k_n_axis[i];
     }
@@ -861,7 +871,7 @@ static int32_t in_explicit_core(const rta_real x[13], const rta_real r_p[3], con
 /** x in R (rpod/control/rta.py backup_recovers): every state from x on keeps the state constraints
  * (collision box, speed, corridor, field of view with rollout_fov_deg), and x or the backup flown from x on
  * the one-step model (its force limited by the plume half-space) within RPOD_RTA_ROLLOUT_STEPS periods is
- * in E or has its port inside the field of view's min range.
+ * in E or has its port inside the field of view's min range at a closing speed within E's first band.
  * Worst case: RPOD_RTA_ROLLOUT_STEPS x (backup law + prediction + checks) + 1 check.
  * @req RTA-REQ-07
  */
@@ -884,7 +894,7 @@ static int32_t backup_recovers(const rta_real x[13])
         if (keeps(xk, r_p, d, k_corridor_range, k_fov_range, k_rollout_cos_fov) == 0) {
             return 0;
         }
-        if ((d <= k_fov_min_range) || (in_explicit_core(xk, r_p, v_p, d) != 0)) {
+        if (((d <= k_fov_min_range) && (closing_in_band(v_p, 0) != 0)) || (in_explicit_core(xk, r_p, v_p, d) != 0)) {
             return 1;
         }
         if (k == RPOD_RTA_ROLLOUT_STEPS) {

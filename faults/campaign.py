@@ -50,8 +50,7 @@ from rpod.control.rta import MODE_BACKUP, MODE_FILTERED
 from rpod.dynamics.constraints import NAMES as CONSTRAINTS
 from rpod.dynamics.constraints import margins as constraint_margins
 from rpod.dynamics.initial import initial_states
-from rpod.dynamics.plant import PlantParams, collided, docked, saturate, step
-from rpod.dynamics.rotations import quat_mul
+from rpod.dynamics.plant import PlantParams, collided, docked, measured, saturate, step
 from rpod.scenario.config import Dispersions, Scenario, load_scenario
 from rpod.sil.rta_c import CRta
 
@@ -186,21 +185,7 @@ def make_measure(case: str, n: int, rng: np.random.Generator, sc: Scenario) -> C
         return measure
     if case == "dispersions":
         dp = _dispersions(sc)
-        sig = np.array([dp.nav_position_m] * 3 + [dp.nav_velocity_m_s] * 3)
-        sig_att = math.radians(dp.nav_attitude_deg)
-        sig_w = math.radians(dp.nav_rate_deg_s)
-
-        def measure(t, idx, x):
-            m = len(idx)
-            y = x.copy()
-            y[:, 0:6] += rng.normal(size=(m, 6)) * sig
-            dth = rng.normal(size=(m, 3)) * sig_att
-            dq = np.concatenate([np.ones((m, 1)), 0.5 * dth], 1)
-            q = quat_mul(y[:, 6:10], dq)
-            y[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
-            y[:, 10:13] += rng.normal(size=(m, 3)) * sig_w
-            return y
-        return measure
+        return lambda t, idx, x: measured(x, dp, rng)
     return lambda t, idx, x: x
 
 

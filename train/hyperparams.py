@@ -61,6 +61,7 @@ class TrainConfig:
     imitation_range_scale: float = key(1.2)     # the warm start's initial states: the training range widened by this
     imitation_final_weight: float = key(0.0, ge=0)  # extra loss weight of the states within imitation_final_range_m
     imitation_final_range_m: float = key(0.0, ge=0)  # port distance of the final approach (m)
+    imitation_nav_noise: float = key(0.0, ge=0)  # the actor sees this x [dispersions]' navigation errors
     critic_warmup_updates: int = key(0, ge=0)   # PPO updates after the warm start that train only the critic
     checkpoint_every: int = key(5, gt=0)        # updates between checkpoints
     threads: int = key(2, gt=0)

@@ -27,8 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from rpod.common.errors import InputError
 from rpod.dynamics.initial import sample_range
-from rpod.dynamics.plant import docked, port_state, saturate, step
+from rpod.dynamics.plant import docked, measured, port_state, saturate, step
 from rpod.scenario.config import Scenario
 from rpod.train.networks import Actor, RunningNormalizer
 
@@ -48,6 +49,7 @@ class ImitationPlan:
     range_scale: float      # the training range widened by this for the warm start's initial states
     final_weight: float = 0.0    # extra loss weight of the states whose port is within final_range_m
     final_range_m: float = 0.0
+    nav_noise: float = 0.0       # the actor sees states with navigation errors of this x [dispersions]'s sigmas
 
 
 def _flip_hemisphere(x: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
@@ -96,27 +98,37 @@ class _Learner:
             return float(((self.actor(z) - target) ** 2).mean())
 
 
+def _measure(x: np.ndarray, sc: Scenario, plan: ImitationPlan, rng: np.random.Generator) -> np.ndarray:
+    """What the actor sees of true states x: x itself, or x with plan.nav_noise x the navigation errors."""
+    if plan.nav_noise == 0.0 or sc.dispersions is None:  # warm_start refuses noise without the table
+        return x
+    return measured(x, sc.dispersions, rng, plan.nav_noise)
+
+
 def _fly(sc: Scenario, expert: Expert, learner: _Learner | None, beta: float, n: int,
-         plan: ImitationPlan, rng: np.random.Generator) -> np.ndarray:
-    """Every state (m, 13) of n episodes from the (widened) training range, flown by the expert with
-    probability beta per step and by the learner otherwise (learner None: the expert alone)."""
+         plan: ImitationPlan, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Every true state (m, 13) of n episodes from the (widened) training range and what the actor saw of
+    it, flown by the expert (on the true state) with probability beta per step and by the learner (on what
+    it saw) otherwise (learner None: the expert alone)."""
     x = sample_range(sc, "train", n, rng, scale=plan.range_scale)
     alive = np.ones(n, dtype=bool)
-    visited = []
+    visited, seen = [], []
     for _ in range(int(round(sc.train_episode_s / sc.dt))):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
             break
         xi = x[idx]
+        yi = _measure(xi, sc, plan, rng)
         visited.append(xi)
+        seen.append(yi)
         u = expert(xi)
         if learner is not None:
             own = rng.random(idx.size) >= beta
-            u = np.where(own[:, None], learner.command(xi), u)
+            u = np.where(own[:, None], learner.command(yi), u)
         xn = step(xi, saturate(u, sc), sc.dt, sc)
         x[idx] = xn
         alive[idx[docked(xn, sc) | ~np.isfinite(xn).all(1)]] = False
-    return np.concatenate(visited)
+    return np.concatenate(visited), np.concatenate(seen)
 
 
 def _loss_weights(states: np.ndarray, sc: Scenario, plan: ImitationPlan) -> torch.Tensor:
@@ -130,9 +142,12 @@ def _loss_weights(states: np.ndarray, sc: Scenario, plan: ImitationPlan) -> torc
 def warm_start(actor: Actor, norm: RunningNormalizer, sc: Scenario, expert: Expert, plan: ImitationPlan,
                seed: int, log: Callable[[str], None] | None = None) -> list[dict]:
     """DAgger the expert into `actor` (its mean network) and set `norm`; returns one record per iteration."""
+    if plan.nav_noise > 0.0 and sc.dispersions is None:
+        raise InputError(f"imitation_nav_noise = {plan.nav_noise} needs the scenario's [dispersions] table "
+                         f"(its navigation errors), and {sc.path} has none")
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    states = _fly(sc, expert, None, 1.0, plan.envs, plan, rng)
+    states, seen = _fly(sc, expert, None, 1.0, plan.envs, plan, rng)
     flipped = torch.as_tensor(_flip_hemisphere(states, np.asarray(sc.q_ref, dtype=np.float64)))
     norm.mean, norm.var = flipped.mean(0), flipped.var(0, unbiased=False) + 1e-8
     norm.count = torch.tensor(float(states.shape[0]) * (plan.iterations + 1), dtype=torch.float64)
@@ -142,7 +157,7 @@ def warm_start(actor: Actor, norm: RunningNormalizer, sc: Scenario, expert: Expe
     history = []
     t0 = time.perf_counter()
     for it in range(plan.iterations + 1):
-        z_all.append(learner.inputs(states))
+        z_all.append(learner.inputs(seen))
         y_all.append(torch.as_tensor(np.clip(expert(states) / limit, -1.0, 1.0), dtype=torch.float32))
         w_all.append(_loss_weights(states, sc, plan))
         z, y = torch.cat(z_all), torch.cat(y_all)
@@ -153,7 +168,7 @@ def warm_start(actor: Actor, norm: RunningNormalizer, sc: Scenario, expert: Expe
             log(f"imitation {it}/{plan.iterations}: {row['samples']} states, mse {mse:.3e} "
                 f"(rms {math.sqrt(mse) * 100:.2f} % of the limits), {row['wall_time_s']:.0f} s")
         if it < plan.iterations:
-            states = _fly(sc, expert, learner, plan.beta * 0.5 ** it, plan.envs, plan, rng)
+            states, seen = _fly(sc, expert, learner, plan.beta * 0.5 ** it, plan.envs, plan, rng)
     return history
 
 

@@ -414,7 +414,7 @@ class PPOTrainer:
         assert sc is not None
         plan = ImitationPlan(cfg.imitation_iterations, cfg.imitation_envs, cfg.imitation_steps_per_fit,
                              cfg.imitation_batch, cfg.imitation_lr, cfg.imitation_beta, cfg.imitation_range_scale,
-                             cfg.imitation_final_weight, cfg.imitation_final_range_m)
+                             cfg.imitation_final_weight, cfg.imitation_final_range_m, cfg.imitation_nav_noise)
         log = print if progress else None
         rows = warm_start(self.actor, self.obs_norm, sc, make_expert(sc, cfg.imitation_expert), plan, self.seed, log)
         write_text_atomic(self.run_dir / "imitation.json", json.dumps({"expert": cfg.imitation_expert,

@@ -36,7 +36,8 @@ Worst-case cost: FILTER_SWEEPS x (1 ball + 5 half-space + 1 box projections) (~4
 
 RTA-REQ-07 (recoverable set R, where the backup recovers). Every state from x on keeps the state
 constraints (path_ok: collision box, speed, corridor, the line of sight within rollout_fov_deg) and x is in
-the explicit set E or has its port within the field of view's min range, or the backup flown on the RTA's
+the explicit set E or has its port within the field of view's min range at a closing speed within E's first
+band (slow enough for the plume-limited braking to meet the docking gate), or the backup flown on the RTA's
 model from x (its force limited by the plume half-space) gets there within recover_rollout_steps periods
 (backup_recovers). The rollout is the worst case of a call: at most recover_rollout_steps x (backup law +
 prediction + checks).
@@ -96,7 +97,7 @@ import numpy as np
 
 from rpod.control.baseline import BaselineController
 from rpod.dynamics.constraints import NoConstraintsError
-from rpod.scenario.config import ConfigError, Scenario
+from rpod.scenario.config import ConfigError, Constraints, Scenario
 from rpod.scenario.reader import read_table
 from rpod.scenario.tables import RtaTable
 
@@ -216,6 +217,30 @@ def _explicit_bands(t: dict) -> tuple:
                  for e, r, sf, ct, cmin, cmax, ls, att, los in zip(*cols))
 
 
+def braking_limit(sc: Scenario, cs: Constraints, r: RtaTable, d: float) -> float:
+    """The fastest closing port speed (m/s) at port distance d from which the braking the plume constraint
+    leaves (max_force - tighten_plume, on the nominal mass) still meets the docking gate's maximum closing
+    speed at the port plane: sqrt(v_gate^2 + 2 a d)."""
+    a = (cs.plume_max_force - r.tighten_plume_N) / sc.mass
+    return math.sqrt(sc.dock_vx[1] ** 2 + 2.0 * a * d)
+
+
+def _check_braking(sc: Scenario, cs: Constraints, r: RtaTable, bands: tuple) -> None:
+    """Refuse a band of E inside the plume filter's range whose closing_max the plume-limited braking cannot
+    bring under the docking gate from the band's near edge: such a set admits states nothing recovers."""
+    near = 0.0
+    for b, e in enumerate(bands):
+        if near < cs.plume_range + r.plume_activation_buffer_m:
+            lim = braking_limit(sc, cs, r, near)
+            if e.closing_max > lim:
+                raise RtaConfigError(
+                    f"{sc.path}: 'rta.explicit_closing_max_m_s' of band {b} ({near:g}-{e.range_hi:g} m) is "
+                    f"{e.closing_max:g} m/s, above {lim:.4f} m/s: from {near:g} m the braking the plume limit "
+                    f"leaves ({cs.plume_max_force:g} - {r.tighten_plume_N:g} N) cannot bring it under "
+                    f"the docking gate's {sc.dock_vx[1]:g} m/s")
+        near = e.range_hi
+
+
 def _perp_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     helper = np.eye(3)[int(np.argmin(np.abs(n)))]
     e1 = np.cross(n, helper)
@@ -245,6 +270,8 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         raise RtaConfigError(f"{sc.path}: 'rta.rollout_fov_deg' ({r.rollout_fov_deg}) must not exceed the field "
                              f"of view's half angle ({cs.fov_half_angle_deg} deg): the rollout must keep the "
                              "constraint")
+    bands = _explicit_bands(t)
+    _check_braking(sc, cs, r, bands)
     n = np.asarray(sc.target_axis, dtype=np.float64)
     e1, e2 = _perp_basis(n)
     return RtaConstants(
@@ -266,7 +293,7 @@ def rta_constants(sc: Scenario) -> RtaConstants:
         recover_cos_fov=math.cos(math.radians(r.recover_fov_deg)), recover_corridor_range=r.recover_corridor_range_m,
         recover_rollout_steps=r.recover_rollout_steps,
         rollout_cos_fov=math.cos(math.radians(r.rollout_fov_deg)), fov_range=cs.fov_range,
-        explicit=_explicit_bands(t), q_des=_t4(sc.q_des),
+        explicit=bands, q_des=_t4(sc.q_des),
         table=dict(t),  # as the file states it: the generated manifest records it
     )
 
@@ -548,6 +575,13 @@ def explicit_band(c: RtaConstants, d: float) -> int:
     return -1
 
 
+def closing_in_band(c: RtaConstants, v_p, b: int) -> bool:
+    """The closing port speed -n . v_p within band b's [closing_min, closing_max] of E: above closing_max the
+    plume-limited braking left cannot bring it under the docking gate's maximum before the port plane."""
+    v_ax = _dot(v_p, c.n_axis)
+    return c.explicit[b].closing_min <= -v_ax <= c.explicit[b].closing_max
+
+
 def in_explicit_core(c: RtaConstants, x, r_p, v_p, d: float) -> bool:
     """E's band bounds at x (r_p, v_p, d: its port position, velocity and distance), the state constraints
     (path_ok) not included."""
@@ -563,9 +597,9 @@ def in_explicit_core(c: RtaConstants, x, r_p, v_p, d: float) -> bool:
     lat = [r_p[i] - axial * c.n_axis[i] for i in range(3)]
     if not _norm(lat) <= e.cone_tan * axial:
         return False
-    v_ax = _dot(v_p, c.n_axis)
-    if not (e.closing_min <= -v_ax and -v_ax <= e.closing_max):
+    if not closing_in_band(c, v_p, b):
         return False
+    v_ax = _dot(v_p, c.n_axis)
     v_lat = [v_p[i] - v_ax * c.n_axis[i] for i in range(3)]
     if not _norm(v_lat) <= e.lateral_speed:
         return False
@@ -587,23 +621,25 @@ def in_explicit(c: RtaConstants, x) -> bool:
 
 def backup_recovers(c: RtaConstants, x, backup) -> bool:
     """x in the recoverable set R: x keeps every state constraint (the field of view with rollout_fov_deg, a
-    margin for the model) and is in the explicit set E or has its port within the field of view's min range,
-    or the backup, flown on the RTA's one-step model (predict) from x with its force limited by the plume
-    half-space (plume_only), keeps them and gets there within recover_rollout_steps periods."""
+    margin for the model) and is in the explicit set E or has its port within the field of view's min range
+    at a closing speed within E's first band (closing_in_band), or the backup, flown on the RTA's one-step
+    model (predict) from x with its force limited by the plume half-space (plume_only), keeps them and gets
+    there within recover_rollout_steps periods."""
     return rollout(c, x, backup)[0]
 
 
 def rollout(c: RtaConstants, x, backup) -> tuple[bool, int]:
     """backup_recovers(c, x, backup) and the number of model steps it flew (at most recover_rollout_steps:
     the loop the worst case of a call is made of). Each state from x on must keep the state constraints;
-    the first one in E or with its port within the field of view's min range ends it (recoverable)."""
+    the first one in E, or with its port within the field of view's min range at a closing speed in E's first
+    band, ends it (recoverable)."""
     xk = list(x)
     for k in range(c.recover_rollout_steps + 1):
         r_p, v_p = _port(c, xk)
         d = _norm(r_p)
         if not _keeps(c, xk, r_p, d, c.corridor_range, c.fov_range, c.rollout_cos_fov):
             return False, k
-        if d <= c.fov_min_range or in_explicit_core(c, xk, r_p, v_p, d):
+        if (d <= c.fov_min_range and closing_in_band(c, v_p, 0)) or in_explicit_core(c, xk, r_p, v_p, d):
             return True, k
         if k == c.recover_rollout_steps:
             break

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from rpod.dynamics import backend as B
-from rpod.dynamics.rotations import cross, euler321, quat_rotate, quat_rotate_inv
-from rpod.scenario.config import Scenario
+from rpod.dynamics.rotations import cross, euler321, quat_mul, quat_rotate, quat_rotate_inv
+from rpod.scenario.config import Dispersions, Scenario
 
 STATE_NAMES = ("r_x", "r_y", "r_z", "v_x", "v_y", "v_z", "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z")
 STATE_UNITS = ("m", "m", "m", "m/s", "m/s", "m/s", "1", "1", "1", "1", "rad/s", "rad/s", "rad/s")
@@ -62,6 +62,21 @@ class PlantParams:
         if self.misalignment is not None:
             u[:, 0:3] = np.einsum("nij,nj->ni", self.misalignment, u[:, 0:3])
         return u
+
+
+def measured(x: np.ndarray, nav: Dispersions, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    """The navigation solution of true states x (n, 13): Gaussian errors of 1-sigma scale * nav's per axis on
+    position, velocity and rates, and the attitude turned by a small rotation of 1-sigma scale *
+    nav_attitude_deg about each body axis (renormalised)."""
+    n = len(x)
+    y = x.copy()
+    sig = scale * np.array([nav.nav_position_m] * 3 + [nav.nav_velocity_m_s] * 3)
+    y[:, 0:6] += rng.normal(size=(n, 6)) * sig
+    dth = rng.normal(size=(n, 3)) * (scale * np.radians(nav.nav_attitude_deg))
+    q = quat_mul(y[:, 6:10], np.concatenate([np.ones((n, 1)), 0.5 * dth], 1))
+    y[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    y[:, 10:13] += rng.normal(size=(n, 3)) * (scale * np.radians(nav.nav_rate_deg_s))
+    return y
 
 
 def _inertia_times(m_nominal: np.ndarray, m_per_run: np.ndarray | None, v: Any) -> Any:

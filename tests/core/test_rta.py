@@ -272,6 +272,46 @@ def test_rta_config_errors(sc):
             rta.rta_constants(scenario_from_table(t))
 
 
+def test_a_band_of_e_faster_than_the_plume_limited_braking_is_refused(sc):
+    """Within the plume range only max_force - tighten_plume (67 N) may brake: from the near edge d of a band
+    the fastest closing speed that still meets the docking gate's 0.15 m/s is sqrt(0.15^2 + 2 (67 N / m) d)
+    (0.15 m/s at 0 m, 0.1638 m/s at 1 m for the 30,322.9 kg CSM). A band allowing more admits states nothing
+    recovers; the shipped bands are within it."""
+    table = dict(sc.table)
+    closing = list(table["rta"]["explicit_closing_max_m_s"])
+    a = (80.0 - 13.0) / 30322.9
+    for band, near in ((0, 0.0), (1, 1.0)):
+        assert closing[band] <= math.sqrt(0.15 ** 2 + 2 * a * near)
+        for value, refused in ((math.sqrt(0.15 ** 2 + 2 * a * near) + 1e-3, True), (closing[band], False)):
+            t = dict(table)
+            t["rta"] = {**table["rta"], "explicit_closing_max_m_s": closing[:band] + [value] + closing[band + 1:]}
+            if refused:
+                with pytest.raises(rta.RtaConfigError, match=f"band {band} .*cannot bring it under"):
+                    rta.rta_constants(scenario_from_table(t))
+            else:
+                rta.rta_constants(scenario_from_table(t))
+
+
+@pytest.mark.parametrize("closing, recoverable", [(0.12, True), (0.17, False)])
+def test_the_rollout_ends_inside_1_m_only_at_a_closing_speed_the_braking_can_meet(sc, c, backup, closing,
+                                                                                    recoverable):
+    """The port 0.8 m out on the axis, docked attitude: at 0.12 m/s BACKUP mode docks on the plant; at 0.17 m/s
+    the 67 N the plume limit leaves bring it to 0.159 m/s at the port plane (v^2 - 2 a d), over the gate's
+    0.15: it passes without docking. The rollout must tell them apart (it once admitted every state within the
+    field of view's 1 m min range, whatever its speed)."""
+    from rpod.dynamics.plant import docked
+
+    n = np.asarray(c.n_axis)
+    x = _state_at_port(sc, 0.8 * n, v=-closing * n)
+    assert rta.backup_recovers(c, list(x), backup) is recoverable
+    fly, ok = x[None].copy(), False
+    backup_mode = rta.RtaBackup(sc)
+    for _ in range(40):
+        fly = step(fly, backup_mode(fly), sc.dt, sc)
+        ok = ok or bool(docked(fly, sc)[0])
+    assert ok is recoverable
+
+
 def test_codegen_rta_without_constraints_is_a_one_line_error(small_c_dir, tmp_path):
     onnx, _ = small_c_dir
     out = tmp_path / "c"

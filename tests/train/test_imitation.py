@@ -2,14 +2,18 @@
 starts from it (and lets its policy compete in the selection)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
+import pytest
 import torch
 
+from rpod.common.errors import InputError
 from rpod.control.baseline import BaselineController
 from rpod.control.guidance import GuidanceController
 from rpod.dynamics.initial import initial_states
 from rpod.sim.montecarlo import visited_states
+from rpod.train import imitation
 from rpod.train.checkpoint import load_file
 from rpod.train.imitation import ImitationPlan, warm_start
 from rpod.train.networks import Actor, RunningNormalizer
@@ -109,3 +113,26 @@ def test_a_run_starts_from_the_warm_start_and_its_critic_learns_first(tmp_path):
                    for k in one["train_state"]["critic"])
     # without the warm-up the same run moves the actor from its warm start
     assert not torch.equal(free["actor"]["mean_net.0.weight"], two["actor"]["mean_net.0.weight"])
+
+
+def test_the_actor_sees_the_navigation_errors_and_the_expert_the_true_state(sc):
+    """With nav_noise the rollout keeps the true states and what the actor saw: their differences have the
+    [dispersions] sigmas x nav_noise (per axis; position, velocity, rates), the quaternion stays a unit one;
+    without, the two are the same array. A scenario without the table is refused before any flight."""
+    plan = ImitationPlan(0, 64, 1, 64, 1e-3, 0.5, 1.2, nav_noise=2.0)
+    x, seen = imitation._fly(sc, GuidanceController(sc), None, 1.0, plan.envs, plan, np.random.default_rng(3))
+    dp = sc.dispersions
+    err = seen - x
+    assert len(x) > 5000
+    for cols, sigma in (((0, 1, 2), dp.nav_position_m), ((3, 4, 5), dp.nav_velocity_m_s),
+                        ((10, 11, 12), np.radians(dp.nav_rate_deg_s))):
+        std = err[:, list(cols)].std(0)
+        assert np.all(np.abs(std / (2.0 * sigma) - 1.0) < 0.05), (cols, std, sigma)
+    assert np.allclose(np.linalg.norm(seen[:, 6:10], axis=1), 1.0)
+    angle = 2.0 * np.degrees(np.arccos(np.clip(np.abs(np.sum(seen[:, 6:10] * x[:, 6:10], 1)), 0, 1)))
+    assert 0.5 * 2.0 * dp.nav_attitude_deg < np.median(angle) < 4.0 * 2.0 * dp.nav_attitude_deg
+    quiet = ImitationPlan(0, 8, 1, 64, 1e-3, 0.5, 1.2)
+    x0, seen0 = imitation._fly(sc, GuidanceController(sc), None, 1.0, quiet.envs, quiet, np.random.default_rng(3))
+    assert seen0 is x0 or np.array_equal(seen0, x0)
+    with pytest.raises(InputError, match=r"\[dispersions\]"):
+        warm_start(*_fresh(0), replace(sc, dispersions=None), GuidanceController(sc), plan, seed=1)
