@@ -129,3 +129,11 @@ def former_c_dir(tmp_path_factory):
     from policies import FORMER_POLICY
 
     return _exported_and_generated(FORMER_POLICY, tmp_path_factory.mktemp("former_cert"))
+
+
+@pytest.fixture(scope="session")
+def quiet_warm_start_c_dir(tmp_path_factory):
+    """The warm start fitted without navigation errors (tests/support/policies.py), exported and generated."""
+    from policies import QUIET_WARM_START
+
+    return _exported_and_generated(QUIET_WARM_START, tmp_path_factory.mktemp("quiet_cert"))

@@ -1,6 +1,7 @@
 """VNN-LIB properties (sil/vnnlib.py) and `rpod certify` end to end: the Apollo properties are proved on the
 former PPO policy and a planted wrong weight turns the braking property into a refutation whose
-counterexample the generated C confirms; the shipped policy refutes it off the states it flies; the CLI
+counterexample the generated C confirms; the shipped policy proves it, its warm start fitted without
+navigation errors refutes it off the states it flies; the CLI
 writes certificate.json (listed in the manifest) or fails cleanly."""
 
 from __future__ import annotations
@@ -74,11 +75,18 @@ def test_the_properties_are_proved_or_vacuous_on_the_former_policy(former_c_dir)
             assert res["verdict"] == verdict, res
 
 
-def test_the_shipped_policy_brakes_beyond_the_property_off_the_states_it_flies(apollo_c_dir):
-    """The warm-started policy flies its final approach within millimetres and 1e-4 rad/s of the docked state;
-    over the property's wider box (0.15 m, 0.05 m/s across, 0.005 rad/s) it extrapolates to braking beyond
-    450 N: the certifier refutes the property with a counterexample the generated C confirms."""
+def test_the_shipped_policy_is_proved_and_its_quiet_warm_start_refuted(apollo_c_dir, quiet_warm_start_c_dir):
+    """The same recipe with and without navigation errors in the warm start's fit: the shipped policy (fitted
+    on measured states) is proved on the braking property; the one fitted on exact states flies its final
+    approach within millimetres and 1e-4 rad/s of the docked state and, over the property's wider box
+    (0.15 m, 0.05 m/s across, 0.005 rad/s), extrapolates to braking beyond 450 N: refuted, with a
+    counterexample the generated C confirms."""
     onnx_path, c_dir = apollo_c_dir
+    net = read_net(onnx_path)
+    with Runner(net, 1) as run:
+        res = _check_property(_braking(net), net, run, TorchNet(net, torch.float64), c_dir, 512, 0, lambda s: None)
+    assert res["verdict"] == "proved" and "counterexample" not in res, res
+    onnx_path, c_dir = quiet_warm_start_c_dir
     net = read_net(onnx_path)
     spec = _braking(net)
     with Runner(net, 1) as run:
