@@ -132,6 +132,9 @@ def test_short_campaign_rta_keeps_every_constraint(policy, onnx, former_onnx, tm
     if policy == "former":
         assert res["cases"]["seu"]["policy"]["collisions"] > 0 and res["cases"]["seu"]["policy"]["violating_runs"] > 0
     assert res["cases"]["nominal"]["policy"]["violating_runs"] == 0  # the shipped policy keeps them on its own
+    if policy == "shipped":  # ... and under the dispersions (fitted on measured states; fitted on exact ones,
+        # the same recipe broke the plume limit in 197 of 200 runs)
+        assert res["cases"]["dispersions"]["policy"]["violating_runs"] == 0, res["cases"]["dispersions"]["policy"]
     assert res["cases"]["nominal"]["policy+rta"]["switches_to_backup"] == 0  # ... and the RTA stays out of the way
     files = faults.write_outputs(campaign, tmp_path / "out")
     table = (tmp_path / "out" / "faults.md").read_text()
