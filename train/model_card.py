@@ -197,8 +197,11 @@ def _warm_start_lines(info: dict) -> list[str]:
     if not im or not im.get("iterations"):
         return []
     last = im["iterations"][-1]
-    return [f"- Warm start: DAgger of the `{im['expert']}` controller into the actor, {last['iteration']} iterations "
-            f"after the expert's own rollout, {last['samples']:,} labelled states, final mean squared error "
+    noise = float(info.get("train_config", {}).get("imitation_nav_noise", 0.0))
+    seen = (f" (the actor on measured states: {noise:g} x the [dispersions] navigation errors, the expert on "
+            "the true ones)" if noise > 0 else "")
+    return [f"- Warm start: DAgger of the `{im['expert']}` controller into the actor{seen}, {last['iteration']} "
+            f"iterations after the expert's own rollout, {last['samples']:,} labelled states, final mean squared error "
             f"{last['mse']:.2e} (rms {100 * last['mse'] ** 0.5:.1f} % of the actuator limits), "
             f"{last['wall_time_s']:.0f} s; then PPO (update 0 is the warm start itself)."]
 

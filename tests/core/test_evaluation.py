@@ -101,8 +101,12 @@ def test_model_card_results_are_the_policy_and_baseline_monte_carlo(small_policy
     card = (tmp_path / "model" / "MODEL_CARD.md").read_text()
     assert f"- Machine: {info['machine']};" in card and "| edge (128, 0) |" in card
     # the run's warm start by imitation, from its own record; a run without one says nothing of it
-    assert "- Warm start: DAgger of the `guidance` controller into the actor, 1 iterations" in card
+    assert "- Warm start: DAgger of the `guidance` controller into the actor" in card and "1 iterations" in card
     assert "250 labelled states" in card and "rms 1.0 % of the actuator limits" in card
+    # whether the actor fitted on measured states, from the run's imitation_nav_noise
+    for noise, says in ((0.0, False), (1.0, True)):
+        text = model_card.render_card({**info, "train_config": {**info["train_config"], "imitation_nav_noise": noise}})
+        assert ("into the actor (the actor on measured states: 1 x the [dispersions] navigation errors" in text) is says
     assert "Warm start" not in model_card.render_card({k: v for k, v in info.items() if k != "imitation"})
 
 
