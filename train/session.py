@@ -39,6 +39,9 @@ def run_training(config: str | Path, out: str | Path, resume: bool = False, tota
     say = log or (lambda s: None)
     sc = load_scenario(config)
     cfg = train_config_from_table(sc.train, sc.path, **overrides)
+    if cfg.imitation_iterations > 0 and cfg.imitation_nav_noise > 0 and sc.dispersions is None:
+        raise InputError(f"imitation_nav_noise = {cfg.imitation_nav_noise} needs the scenario's [dispersions] "
+                         f"table (its navigation errors), and {sc.path} has none")
     batch = cfg.batch_size
     batch_words = f"one batch is num_envs x rollout_steps = {cfg.num_envs} x {cfg.rollout_steps} = {batch:,} env steps"
     out = Path(out)

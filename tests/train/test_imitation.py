@@ -136,3 +136,16 @@ def test_the_actor_sees_the_navigation_errors_and_the_expert_the_true_state(sc):
     assert seen0 is x0 or np.array_equal(seen0, x0)
     with pytest.raises(InputError, match=r"\[dispersions\]"):
         warm_start(*_fresh(0), replace(sc, dispersions=None), GuidanceController(sc), plan, seed=1)
+
+
+def test_a_noisy_warm_start_without_the_dispersions_table_is_refused_before_anything_is_written(tmp_path):
+    lines = open("configs/apollo.toml").read().split("\n")
+    start = next(k for k, line in enumerate(lines) if line.startswith("[dispersions]"))
+    end = next(k for k, line in enumerate(lines) if line.startswith("[train]"))
+    config = tmp_path / "no_dispersions.toml"
+    config.write_text("\n".join(lines[:start] + lines[end:]))
+    out = tmp_path / "run"
+    with pytest.raises(InputError, match=r"imitation_nav_noise = 1.0 needs the scenario's \[dispersions\]"):
+        run_training(config, out, imitation_iterations=1, imitation_nav_noise=1.0, progress=False)
+    assert not out.exists()
+    assert "[dispersions]" in open("configs/apollo.toml").read()  # the table the shipped recipe reads
