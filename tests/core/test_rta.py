@@ -330,12 +330,11 @@ def test_shipped_scenario_has_rta():
 def test_the_rollout_admits_states_the_backup_recovers_on_the_plant(sc):
     """Independent of the model: BACKUP mode flown on the plant from broadly sampled states (any attitude,
     speeds up to the limit in any direction, rates up to 6 deg/s). Of the states the rollout admits, 0 of
-    103 fail here (500 candidates; 107 admitted before E's near bands were narrowed); of those only the
-    hand-built R0 admits, 15 of 121: the rollout is the sounder test, and every failure of R0 is a state the
-    rollout refuses."""
+    125 fail here (600 candidates); of those only the hand-built R0 admits, 25 of 149: the rollout is the
+    sounder test, and every failure of R0 is a state the rollout refuses."""
     from rpod.faults.rta_validation import validate_sets
 
-    r = validate_sets(sc, 500, 11)
+    r = validate_sets(sc, 600, 11)
     roll, r0_only = r["rollout"], r["r0_not_rollout"]
     assert roll["states"] >= 100 and roll["failed"] <= 0.05 * roll["states"]
     assert roll["failed"] / roll["states"] < (r0_only["failed"] / r0_only["states"]) / 3
