@@ -98,10 +98,18 @@ class _Learner:
             return float(((self.actor(z) - target) ** 2).mean())
 
 
+def require_dispersions(sc: Scenario, nav_noise: float) -> None:
+    """Refuse a warm start on measured states (nav_noise > 0) for a scenario without [dispersions]."""
+    if nav_noise > 0.0 and sc.dispersions is None:
+        raise InputError(f"imitation_nav_noise = {nav_noise} needs the scenario's [dispersions] table (its "
+                         f"navigation errors), and {sc.path} has none")
+
+
 def _measure(x: np.ndarray, sc: Scenario, plan: ImitationPlan, rng: np.random.Generator) -> np.ndarray:
     """What the actor sees of true states x: x itself, or x with plan.nav_noise x the navigation errors."""
-    if plan.nav_noise == 0.0 or sc.dispersions is None:  # warm_start refuses noise without the table
+    if plan.nav_noise == 0.0:
         return x
+    assert sc.dispersions is not None  # require_dispersions, in warm_start
     return measured(x, sc.dispersions, rng, plan.nav_noise)
 
 
@@ -142,9 +150,7 @@ def _loss_weights(states: np.ndarray, sc: Scenario, plan: ImitationPlan) -> torc
 def warm_start(actor: Actor, norm: RunningNormalizer, sc: Scenario, expert: Expert, plan: ImitationPlan,
                seed: int, log: Callable[[str], None] | None = None) -> list[dict]:
     """DAgger the expert into `actor` (its mean network) and set `norm`; returns one record per iteration."""
-    if plan.nav_noise > 0.0 and sc.dispersions is None:
-        raise InputError(f"imitation_nav_noise = {plan.nav_noise} needs the scenario's [dispersions] table "
-                         f"(its navigation errors), and {sc.path} has none")
+    require_dispersions(sc, plan.nav_noise)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     states, seen = _fly(sc, expert, None, 1.0, plan.envs, plan, rng)

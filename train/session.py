@@ -13,6 +13,7 @@ from rpod.scenario.config import DEFAULT_CONFIG, ConfigError, load_scenario
 from rpod.train.checkpoint import CheckpointError, load_file
 from rpod.train.curves import plot_training
 from rpod.train.hyperparams import train_config_from_table
+from rpod.train.imitation import require_dispersions
 from rpod.train.ppo import docking_trainer
 
 
@@ -39,9 +40,8 @@ def run_training(config: str | Path, out: str | Path, resume: bool = False, tota
     say = log or (lambda s: None)
     sc = load_scenario(config)
     cfg = train_config_from_table(sc.train, sc.path, **overrides)
-    if cfg.imitation_iterations > 0 and cfg.imitation_nav_noise > 0 and sc.dispersions is None:
-        raise InputError(f"imitation_nav_noise = {cfg.imitation_nav_noise} needs the scenario's [dispersions] "
-                         f"table (its navigation errors), and {sc.path} has none")
+    if cfg.imitation_iterations > 0:
+        require_dispersions(sc, cfg.imitation_nav_noise)  # before anything is written
     batch = cfg.batch_size
     batch_words = f"one batch is num_envs x rollout_steps = {cfg.num_envs} x {cfg.rollout_steps} = {batch:,} env steps"
     out = Path(out)
